@@ -1,0 +1,123 @@
+"""The ``twin`` command. Thin: parses flags, calls the library, reports; errors exit with status 2."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from twin.errors import TwinError
+from twin.scene.catalog import PART_CLASSES
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"the seed must be an integer, got {text!r}") from None
+
+
+def draw_classes(n: int, classes: Sequence[str], rng: np.random.Generator) -> list[str]:
+    """``n`` part classes: every allowed class in turn, in a seeded random order, repeated."""
+    order = list(rng.permutation(list(classes)))
+    return [str(order[i % len(order)]) for i in range(n)]
+
+
+def cmd_scene(args: argparse.Namespace) -> dict:
+    """Build the cell, drop and settle parts, render one labelled RGB-D frame and write it."""
+    from twin.sim.camera import SimCamera
+    from twin.sim.cell import SimCell
+    from twin.sim.depth_noise import DepthNoise
+
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(args.seed)
+    classes = draw_classes(args.parts, args.classes or PART_CLASSES, rng)
+    sim = SimCell.build(classes, seed=args.seed)
+    t_build = time.perf_counter() - t0
+    settle_time = float(sim.data.time)
+    with SimCamera(sim, depth_noise=DepthNoise() if args.depth_noise else None) as cam:
+        t1 = time.perf_counter()
+        frame = cam.capture(rng=np.random.default_rng(args.seed))
+        t_render = time.perf_counter() - t1
+        T_base_camera = cam.T_base_camera
+    from twin.scene.snapshot import write_snapshot
+
+    files = write_snapshot(args.out, frame, T_base_camera, classes, sim.part_poses())
+    if args.rerun or args.viewer:
+        from twin.viz import CellLogger, start_recording
+
+        rec = start_recording("twin_scene", path=args.rerun, spawn=args.viewer)
+        logger = CellLogger(sim, rec)
+        logger.log_state()
+        logger.log_frame(frame, T_base_camera)
+        rec.flush()
+    return {
+        "command": "scene",
+        "seed": args.seed,
+        "parts": [{"instance": i, "class": c} for i, c in enumerate(classes)],
+        "settle_sim_time_s": round(settle_time, 4),
+        "max_penetration_mm": round(sim.max_part_penetration() * 1000, 4),
+        "build_and_settle_s": round(t_build, 4),
+        "render_s": round(t_render, 4),
+        "out": str(args.out),
+        "files": [str(f) for f in files] + ([str(args.rerun)] if args.rerun else []),
+    }
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="twin", description="Digital twin of a vision-guided robotic sorting cell.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser(
+        "scene",
+        help="build the cell, settle parts, render one labelled RGB-D frame",
+        description="Build the simulated cell, drop parts on the work area and let them settle, render what the "
+        "fixed camera sees, and write rgb.png, depth.png (16-bit mm), segmentation.png (16-bit instance labels), "
+        "camera.json and parts.json.",
+    )
+    p.add_argument("--seed", type=_seed, default=0, help="random seed (integer, default 0)")
+    p.add_argument("--parts", type=_positive_int, default=6, help="number of parts to drop (default 6)")
+    p.add_argument("--classes", nargs="+", choices=PART_CLASSES, metavar="CLASS",
+                   help=f"classes to draw parts from (default all): {', '.join(PART_CLASSES)}")
+    p.add_argument("--out", type=Path, default=Path("out/scene"), help="output folder (default out/scene)")
+    p.add_argument("--depth-noise", action="store_true", help="apply the D435 depth noise model")
+    p.add_argument("--rerun", type=Path, metavar="FILE", help="also log the cell and the frame to this .rrd file")
+    p.add_argument("--viewer", action="store_true", help="also stream to a live rerun viewer")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.set_defaults(func=cmd_scene)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        summary = args.func(args)
+        if args.json:
+            from twin.fileio import write_json_atomic
+
+            write_json_atomic(args.json, summary)
+    except TwinError as exc:
+        print(f"twin {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""Random drop poses for parts above the work area, and the check that they fit on it.
+
+Parts are spawned at uniformly random orientations and positions over the work area, each one
+high enough that its bounding sphere clears the table and every part spawned before it; physics
+then lets them fall and settle (twin.sim.cell.SimCell.settle).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from twin.errors import SceneError
+from twin.geometry import make_transform, random_rotation
+from twin.scene.catalog import PartInfo
+
+#: Fraction of the work area that the parts' footprints may cover together.
+MAX_AREA_FILL = 0.8
+#: Vertical clearance between spawned bounding spheres [m].
+SPAWN_CLEARANCE = 0.005
+
+
+@dataclass(frozen=True)
+class WorkArea:
+    """Axis-aligned rectangle on the table top (z = top) in the base frame, sizes in [m]."""
+
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+    top: float = 0.0
+
+    @property
+    def area(self) -> float:
+        """Area in [m^2]."""
+        return (self.x_max - self.x_min) * (self.y_max - self.y_min)
+
+    @classmethod
+    def from_model(cls, model: mujoco.MjModel, site: str = "work_area") -> WorkArea:
+        """The work area marked by a box site in the model (site centre and half sizes)."""
+        s = model.site(site)
+        (cx, cy, cz), (hx, hy, hz) = s.pos, s.size
+        return cls(cx - hx, cx + hx, cy - hy, cy + hy, cz - hz)
+
+
+def check_fits(infos: Sequence[PartInfo], area: WorkArea) -> None:
+    """Raise SceneError if the parts' footprints exceed MAX_AREA_FILL of the work area."""
+    need = sum(i.footprint_area for i in infos)
+    have = MAX_AREA_FILL * area.area
+    if need > have:
+        per_part = need / max(len(infos), 1)
+        raise SceneError(
+            f"{len(infos)} parts need {need:.3f} m^2 of table but the work area holds {have:.3f} m^2 "
+            f"({area.area:.3f} m^2 x {MAX_AREA_FILL}); at most about {int(have / per_part)} parts of these classes fit"
+        )
+
+
+def random_drop_poses(infos: Sequence[PartInfo], area: WorkArea, rng: np.random.Generator) -> list[np.ndarray]:
+    """Spawn poses T_base_part (4x4) for the parts, in order, above the work area.
+
+    Each part gets a uniformly random orientation and an x, y drawn so that its footprint lies
+    inside the area; its height is the lowest at which its bounding sphere clears the table and
+    the spheres of all earlier parts.
+    """
+    check_fits(infos, area)
+    placed: list[tuple[np.ndarray, float]] = []
+    poses = []
+    for info in infos:
+        r = info.bounding_radius
+        margin = min(0.5 * max(info.size), 0.5 * (area.x_max - area.x_min), 0.5 * (area.y_max - area.y_min)) * 0.9
+        xy = np.array([rng.uniform(area.x_min + margin, area.x_max - margin), rng.uniform(area.y_min + margin, area.y_max - margin)])
+        z = area.top + r + SPAWN_CLEARANCE
+        for centre, r_other in placed:
+            reach = r + r_other + SPAWN_CLEARANCE
+            d_xy = np.linalg.norm(xy - centre[:2])
+            if d_xy < reach:
+                z = max(z, centre[2] + np.sqrt(reach**2 - d_xy**2))
+        centre = np.array([xy[0], xy[1], z])
+        placed.append((centre, r))
+        poses.append(make_transform(random_rotation(rng), centre))
+    return poses

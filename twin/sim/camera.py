@@ -1,0 +1,170 @@
+"""The simulated fixed RGB-D camera: MuJoCo offscreen rendering of the cell's ``d435_color`` camera.
+
+One frame costs two render passes over one scene update: a shaded pass whose colour and depth
+buffers are read together (mjr_readPixels), and a flat segmentation pass whose colours encode
+geom ids. The GL context, MjrContext and MjvScene are made once and reused.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from twin.camera import Camera, CameraIntrinsics, Frame
+from twin.geometry import make_transform
+from twin.scene.compose import CAMERA_NAME
+from twin.sim.cell import SimCell
+from twin.sim.depth_noise import DepthNoise
+
+#: MuJoCo camera frame (x right, y up, looks along -z) -> OpenCV camera frame (x right, y down, z forward).
+_MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
+
+
+def camera_intrinsics(model: mujoco.MjModel, camera: int | str = CAMERA_NAME) -> CameraIntrinsics:
+    """Intrinsics of a model camera at its own resolution.
+
+    A camera with ``sensorsize`` uses its focal and principal values (length units converted to
+    pixels through the sensor size); otherwise fx = fy = (H/2) / tan(fovy/2) with the principal
+    point at the image centre.
+    """
+    cam = model.camera(camera)
+    width, height = (int(v) for v in model.cam_resolution[cam.id])
+    sensor = model.cam_sensorsize[cam.id]
+    if sensor[0] > 0 and sensor[1] > 0:
+        fx_len, fy_len, px_len, py_len = model.cam_intrinsic[cam.id]
+        fx, fy = fx_len / sensor[0] * width, fy_len / sensor[1] * height
+        # MuJoCo's principal offset points from the principal point to the image centre.
+        cx, cy = width / 2 - px_len / sensor[0] * width, height / 2 - py_len / sensor[1] * height
+    else:
+        fx = fy = (height / 2) / np.tan(np.deg2rad(model.cam_fovy[cam.id]) / 2)
+        cx, cy = width / 2, height / 2
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return CameraIntrinsics(K=K, width=width, height=height)
+
+
+class SimCamera(Camera):
+    """Renders RGB, metric depth and instance segmentation of a :class:`SimCell`.
+
+    Args:
+        cell: The simulated cell.
+        camera: Name or id of the model camera.
+        depth_noise: Optional D435-like depth noise model applied to every depth image.
+        segmentation: Render the instance segmentation pass.
+    """
+
+    def __init__(
+        self,
+        cell: SimCell,
+        camera: int | str = CAMERA_NAME,
+        *,
+        depth_noise: DepthNoise | None = None,
+        segmentation: bool = True,
+    ):
+        self.cell = cell
+        model = cell.model
+        self.camera_id = model.camera(camera).id
+        self._intrinsics = camera_intrinsics(model, self.camera_id)
+        self.depth_noise = depth_noise
+        self.segmentation = segmentation
+        w, h = self._intrinsics.width, self._intrinsics.height
+        if w > model.vis.global_.offwidth or h > model.vis.global_.offheight:
+            raise ValueError(f"camera resolution {w}x{h} exceeds the model's offscreen buffer")
+        self._gl = mujoco.GLContext(w, h)
+        self._gl.make_current()
+        self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom))
+        self._option = mujoco.MjvOption()
+        self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
+        self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        self._rect = mujoco.MjrRect(0, 0, w, h)
+        self._mjcam = mujoco.MjvCamera()
+        self._mjcam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._mjcam.fixedcamid = self.camera_id
+        self._rgb = np.empty((h, w, 3), np.uint8)
+        self._zbuf = np.empty((h, w), np.float32)
+        self._seg = np.empty((h, w, 3), np.uint8)
+        extent = model.stat.extent
+        near, far = model.vis.map.znear * extent, model.vis.map.zfar * extent
+        # Inverse of the reversed-z depth mapping (mjDEPTH_ZEROFAR: 1 at the near plane, 0 at the
+        # far plane): depth = f n / (z (f - n) + n).
+        self._depth_a = far * near / (far - near)
+        self._depth_b = near / (far - near)
+        # geom id -> instance label (part index + 1, 0 for everything else)
+        self._geom_label = (cell.part_geom_owner + 1).astype(np.uint16)
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        return self._intrinsics
+
+    @property
+    def T_base_camera(self) -> np.ndarray:
+        """Ground-truth pose (4x4) of the OpenCV camera frame in the base frame."""
+        d = self.cell.data
+        R = d.cam_xmat[self.camera_id].reshape(3, 3) @ _MUJOCO_TO_OPENCV
+        return make_transform(R, d.cam_xpos[self.camera_id])
+
+    def render_rgb(self) -> np.ndarray:
+        """One shaded pass, colour only: (H, W, 3) uint8. The baseline for render benchmarks."""
+        self._update()
+        mujoco.mjr_render(self._rect, self._scene, self._con)
+        mujoco.mjr_readPixels(self._rgb, None, self._rect, self._con)
+        return np.flipud(self._rgb).copy()
+
+    def capture(self, rng: np.random.Generator | None = None) -> Frame:
+        """Render a labelled frame of the cell's current state.
+
+        Args:
+            rng: Generator for the depth noise (a fresh default_rng(0) when None and noise is on).
+        """
+        self._update()
+        mujoco.mjr_render(self._rect, self._scene, self._con)
+        mujoco.mjr_readPixels(self._rgb, self._zbuf, self._rect, self._con)
+        rgb = np.flipud(self._rgb).copy()
+        depth = self._metric_depth(np.flipud(self._zbuf))
+        if self.depth_noise is not None:
+            depth = self.depth_noise.apply(depth, rng if rng is not None else np.random.default_rng(0))
+        seg = self._render_segmentation() if self.segmentation else None
+        return Frame(rgb=rgb, depth=depth, intrinsics=self._intrinsics, timestamp=float(self.cell.data.time), segmentation=seg)
+
+    def close(self) -> None:
+        if self._con is not None:
+            self._gl.make_current()
+            self._con.free()
+            self._con = None
+            self._gl.free()
+
+    # ---- internals ----------------------------------------------------------------------------
+
+    def _update(self) -> None:
+        self._gl.make_current()
+        mujoco.mjv_updateScene(
+            self.cell.model, self.cell.data, self._option, None, self._mjcam, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+        )
+
+    def _metric_depth(self, zbuf: np.ndarray) -> np.ndarray:
+        depth = (self._depth_a / (zbuf.astype(np.float64) + self._depth_b)).astype(np.float32)
+        depth[zbuf <= 0.0] = 0.0  # nothing hit before the far plane: no reading
+        return depth
+
+    def _render_segmentation(self) -> np.ndarray:
+        flags = self._scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
+        flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
+        try:
+            mujoco.mjr_render(self._rect, self._scene, self._con)
+        finally:
+            flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = False
+            flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = False
+        mujoco.mjr_readPixels(self._seg, None, self._rect, self._con)
+        # Colour encodes segid + 1 (0 = background); map segid -> geom id -> instance label.
+        ngeom = self._scene.ngeom
+        lut = np.zeros(ngeom + 1, np.uint16)
+        geoms = self._scene.geoms
+        for i in range(ngeom):
+            g = geoms[i]
+            if g.objtype == mujoco.mjtObj.mjOBJ_GEOM and g.segid >= 0:
+                lut[g.segid + 1] = self._geom_label[g.objid]
+        seg = self._seg.astype(np.uint32)
+        segid = seg[:, :, 0] | (seg[:, :, 1] << 8) | (seg[:, :, 2] << 16)
+        np.minimum(segid, ngeom, out=segid)
+        return np.flipud(lut[segid]).copy()
