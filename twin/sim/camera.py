@@ -146,7 +146,17 @@ class SimCamera(Camera):
         depth[zbuf <= 0.0] = 0.0  # nothing hit before the far plane: no reading
         return depth
 
+    def render_geom_ids(self) -> np.ndarray:
+        """Segmentation by geom: (H, W) int32 geom id of every pixel, -1 where no geom was hit."""
+        self._update()
+        return self._segment(np.arange(-1, self.cell.model.ngeom, dtype=np.int32), offset=1)
+
     def _render_segmentation(self) -> np.ndarray:
+        return self._segment(np.concatenate([[0], self._geom_label]).astype(np.uint16), offset=1)
+
+    def _segment(self, table: np.ndarray, offset: int) -> np.ndarray:
+        """Flat id-colour pass; ``table[geom_id + offset]`` is the output for a pixel of that geom,
+        ``table[0]`` the output for background."""
         flags = self._scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
         flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
@@ -156,14 +166,14 @@ class SimCamera(Camera):
             flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = False
             flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = False
         mujoco.mjr_readPixels(self._seg, None, self._rect, self._con)
-        # Colour encodes segid + 1 (0 = background); map segid -> geom id -> instance label.
+        # The colour encodes segid + 1 (0 = background); map segid -> geom id -> output value.
         ngeom = self._scene.ngeom
-        lut = np.zeros(ngeom + 1, np.uint16)
+        lut = np.full(ngeom + 1, table[0], dtype=table.dtype)
         geoms = self._scene.geoms
         for i in range(ngeom):
             g = geoms[i]
             if g.objtype == mujoco.mjtObj.mjOBJ_GEOM and g.segid >= 0:
-                lut[g.segid + 1] = self._geom_label[g.objid]
+                lut[g.segid + 1] = table[g.objid + offset]
         seg = self._seg.astype(np.uint32)
         segid = seg[:, :, 0] | (seg[:, :, 1] << 8) | (seg[:, :, 2] << 16)
         np.minimum(segid, ngeom, out=segid)
