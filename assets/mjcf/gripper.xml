@@ -17,6 +17,7 @@
 -->
 <mujoco model="gripper">
   <compiler angle="radian" autolimits="true" texturedir="textures"/>
+  <option integrator="implicitfast"/>
 
   <default>
     <default class="gripper">
@@ -46,7 +47,7 @@
     <mesh name="marker_tile"
           vertex="-0.04 -0.04 0  0.04 -0.04 0  0.04 0.04 0  -0.04 0.04 0
                   -0.04 -0.04 0.001  0.04 -0.04 0.001  0.04 0.04 0.001  -0.04 0.04 0.001"
-          texcoord="1 0  0 0  0 1  1 1  1 0  0 0  0 1  1 1"
+          texcoord="0 0  1 0  1 1  0 1  0 0  1 0  1 1  0 1"
           face="0 2 1  0 3 2  4 5 6  4 6 7  0 1 5  0 5 4  1 2 6  1 6 5  2 3 7  2 7 6  3 0 4  3 4 7"/>
   </asset>
 
@@ -109,7 +110,7 @@
 
   <actuator>
     <!-- ctrl = closing of both fingers together [m]: 0 open (90 mm), 0.09 fully closed. -->
-    <position name="grip" tendon="grip" ctrlrange="0 0.09" kp="4000" kv="60" forcerange="-60 60"/>
+    <position name="grip" tendon="grip" ctrlrange="0 0.09" kp="4000" kv="20" forcerange="-60 60"/>
   </actuator>
 
   <custom>

@@ -124,13 +124,6 @@ def hex_prism(axis, origin, s0: float, s1: float, across_flats: float,
     return cylinder(axis, origin, s0, s1, across_flats / np.sqrt(3.0), 6, phase)
 
 
-def tube(axis, origin, s0: float, s1: float, r_out: float, r_in: float,
-         sides: int = SEG) -> mf.Manifold:
-    """Hollow cylinder (wall between r_in and r_out) from s0 to s1 [mm]."""
-    return cylinder(axis, origin, s0, s1, r_out, sides) - cylinder(
-        axis, origin, s0 - 1.0, s1 + 1.0, r_in, sides)
-
-
 def flat_bar(p0, p1, width: float, z0: float, z1: float, sides: int = SEG_SMALL) -> mf.Manifold:
     """Flat bar with round ends between plan points p0 and p1 (x, y), from z0 to z1 [mm]."""
     ends = [cylinder((0, 0, 1), (p[0], p[1], 0.0), z0, z1, width / 2.0, sides) for p in (p0, p1)]
@@ -159,7 +152,7 @@ def swept_tube(centres: np.ndarray, radials: np.ndarray, normal, r_out: float, r
     n = np.asarray(normal, dtype=float)
 
     def rings(r: float) -> list[np.ndarray]:
-        return [c + r * (cos_t * rad + sin_t * n) for c, rad in zip(centres, radials)]
+        return [c + r * (cos_t * rad + sin_t * n) for c, rad in zip(centres, radials, strict=True)]
 
     outer, inner = rings(r_out), rings(r_in)
     k = len(centres)
@@ -213,8 +206,8 @@ def build_screwdriver() -> PartGeometry:
     tip_w, tip_t = 6.0, 0.8  # flat tip width (along y) and thickness [mm]
 
     r8 = handle_af / 2.0 / np.cos(np.pi / 8)  # octagon circumradius
-    profile = [(0.0, 0.55), (2.0, 0.78), (5.0, 0.92), (9.0, 0.98), (14.0, 1.0),
-               (82.0, 1.0), (90.0, 0.9), (handle_len, 0.68)]  # rounded end, front taper
+    profile = [(0.0, 0.3), (1.5, 0.6), (4.0, 0.82), (8.0, 0.95), (13.0, 1.0),  # domed end
+               (82.0, 1.0), (90.0, 0.9), (handle_len, 0.68)]  # front taper to the ferrule
     handle = loft(x_axis, (0, 0, 0), [(x, s * r8) for x, s in profile], 8, np.pi / 8)
     ferrule = loft(x_axis, (0, 0, 0), [(handle_len, ferrule_r0),
                                        (handle_len + ferrule_len, ferrule_r1)], 24)
@@ -228,7 +221,7 @@ def build_screwdriver() -> PartGeometry:
     return PartGeometry(
         visual={"plastic_red": handle - shaft, "plastic_black": ferrule - shaft, "steel": steel},
         collision=[handle, ferrule, exposed_shaft, blade],
-        grasp_point=(66.0, 0.0, 0.0),  # on the handle flats, at the centre of mass
+        grasp_point=(67.5, 0.0, 0.0),  # on the handle flats, at the centre of mass
         grasp_axis=(0.0, 1.0, 0.0),
         grasp_width=handle_af,
     )
@@ -279,8 +272,9 @@ def build_tee_valve() -> PartGeometry:
     run_half, branch_len = 44.0, 40.0  # port end faces at x = +-44 and y = -40 mm
     bonnet_af, bonnet_top = 27.0, 38.0  # hex bonnet, flats facing +-y (grasp faces)
     stem_r, stem_z0, stem_top = 3.5, 30.0, 48.0
-    hub_r, hub_z0, hub_z1 = 7.0, 40.0, 50.0  # handle hub
-    wing_half, wing_w, wing_z0 = 22.0, 10.0, 43.0  # wing bar along x
+    hub_r, hub_z0, hub_z1 = 5.0, 40.0, 46.0  # handle hub, inside the wing's plan outline
+    # Flat-ended wing along x: no round rim on the part's hull for it to rock on when tipped.
+    wing_half, wing_w, wing_z0, wing_z1 = 22.0, 10.0, 43.0, 50.0
 
     o = (0.0, 0.0, 0.0)
     body = cylinder(z_axis, o, body_z0, body_z1, body_r)
@@ -292,8 +286,7 @@ def build_tee_valve() -> PartGeometry:
     stem = cylinder(z_axis, o, stem_z0, stem_top, stem_r, SEG_SMALL)
     brass = union([body, bonnet] + necks + nuts) - union(bores) - stem
     hub = cylinder(z_axis, o, hub_z0, hub_z1, hub_r, 24)
-    wing = flat_bar((-wing_half + wing_w / 2, 0), (wing_half - wing_w / 2, 0), wing_w,
-                    wing_z0, hub_z1)
+    wing = box((-wing_half, -wing_w / 2, wing_z0), (wing_half, wing_w / 2, wing_z1))
     necks_out = [cylinder(a, o, body_r, end - port_len, neck_r, 24) for a, end in arms]
     return PartGeometry(
         visual={"brass": brass, "steel": stem, "plastic_blue": (hub + wing) - stem},
@@ -338,7 +331,7 @@ def build_six_port_valve() -> PartGeometry:
     cover_r, cover_top = 36.0, 48.0  # top cover (grasped)
     screw_r, screw_h, screw_pcd_r = 3.2, 3.0, 43.0  # cover screws on the body top
     hub_r, hub_top = 12.0, 56.0  # handle hub
-    lever_end, lever_w, lever_z0, lever_z1 = 58.0, 16.0, 51.0, 59.0  # lever along +x
+    lever_x0, lever_x1, lever_w, lever_z0, lever_z1 = -14.0, 58.0, 16.0, 51.0, 59.0  # flat lever
 
     o = (0.0, 0.0, 0.0)
     body = cylinder(z_axis, o, body_z0, body_z1, body_r, SEG, 0.0, chamfer)
@@ -349,7 +342,7 @@ def build_six_port_valve() -> PartGeometry:
     screws = [cylinder(z_axis, (x, y, 0), body_z1, body_z1 + screw_h, screw_r, 12)
               for x, y, _ in bolt_ring(6, screw_pcd_r, 0.0)]
     hub = cylinder(z_axis, o, cover_top, hub_top, hub_r, 24)
-    lever = flat_bar((0.0, 0.0), (lever_end - lever_w / 2, 0.0), lever_w, lever_z0, lever_z1)
+    lever = box((lever_x0, -lever_w / 2, lever_z0), (lever_x1, lever_w / 2, lever_z1))
     return PartGeometry(
         visual={"plastic_grey": union([body] + ports) - union(bores), "plastic_black": cover,
                 "plastic_red": hub + lever, "steel": union(screws)},
@@ -453,14 +446,8 @@ def mat_to_quat(m: np.ndarray) -> np.ndarray:
                   [m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], m[0, 0] + m[1, 1] + m[2, 2]]])
     vals, vecs = np.linalg.eigh(k / 3.0)
     x, y, z, w = vecs[:, np.argmax(vals)]
-    return _canon_quat(np.array([w, x, y, z]))
-
-
-def _canon_quat(q: np.ndarray) -> np.ndarray:
-    """Quaternion with its first non-zero component positive and -0 removed."""
-    q = np.where(np.abs(q) < 1e-12, 0.0, q)
-    nz = q[np.nonzero(q)[0][0]]
-    return q / np.linalg.norm(q) * np.sign(nz) + 0.0
+    q = np.where(np.abs([w, x, y, z]) < 1e-12, 0.0, [w, x, y, z])  # drop fp noise
+    return q / np.linalg.norm(q) * np.sign(q[np.nonzero(q)[0][0]]) + 0.0  # first non-zero > 0
 
 
 def _num(x: float, digits: int = 6) -> str:
@@ -482,12 +469,15 @@ def _mjcf(name: str, materials: list[str], n_collision: int, mass: float, com: n
           inertia: np.ndarray, grasp_pos: np.ndarray, grasp_quat: np.ndarray) -> str:
     """Standalone MJCF text of one part (meshes referenced relative to ``meshes/``)."""
     full = [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]]
-    lines = [f'<mujoco model="{name}">',
+    lines = [f"<!-- Generated by twin.scene.partgen: do not edit; regenerate with python -m twin.scene.partgen. -->",
+             f'<mujoco model="{name}">',
              '  <compiler angle="radian" meshdir="meshes"/>',
+             "  <!-- Collision: convex pieces, condim 4 (torsional friction for grasps), stiff contacts",
+             "       (solref timeconst 5 ms = 2.5 steps of 2 ms) so that parts stacked on one another sink < 1 mm. -->",
              "  <default>", f'    <default class="{name}">', '      <default class="visual">',
              '        <geom type="mesh" group="2" contype="0" conaffinity="0" density="0"/>',
              "      </default>", '      <default class="collision">',
-             '        <geom type="mesh" group="3" condim="4" friction="1 0.01 0.001" density="0"/>',
+             '        <geom type="mesh" group="3" condim="4" friction="1 0.01 0.001" solref="0.005 1" density="0"/>',
              "      </default>", "    </default>", "  </default>", "  <asset>"]
     for mat in materials:
         m = MATERIALS[mat]
@@ -510,9 +500,14 @@ def _mjcf(name: str, materials: list[str], n_collision: int, mass: float, com: n
     return "\n".join(lines)
 
 
+def _require(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
 def generator_versions() -> dict[str, str]:
-    """Versions of the libraries that shape the output bytes."""
-    return {p: importlib.metadata.version(p) for p in ("manifold3d", "numpy", "trimesh")}
+    """Versions of the geometry libraries that shape the output bytes (pinned in the `assets` extra)."""
+    return {p: importlib.metadata.version(p) for p in ("manifold3d", "trimesh")}
 
 
 def export_part(name: str, geom: PartGeometry, out: Path) -> dict:
@@ -528,9 +523,9 @@ def export_part(name: str, geom: PartGeometry, out: Path) -> dict:
     hulls = [trimesh.Trimesh(to_part(v), f, process=False)
              for v, f in (_arrays(c.hull()) for c in geom.collision)]
     for k, h in enumerate(hulls):
-        assert len(h.vertices) < 200, f"{name} collision {k}: {len(h.vertices)} vertices"
+        _require(len(h.vertices) < 200, f"{name} collision piece {k} has {len(h.vertices)} vertices")
     for mat, mesh in meshes.items():
-        assert mesh.is_watertight and len(mesh.faces) <= 6000, f"{name} {mat} mesh"
+        _require(mesh.is_watertight and len(mesh.faces) <= 6000, f"{name} {mat} mesh is open or too big")
 
     # Mass properties: exact volume x density per material, combined about the total COM.
     props = []
@@ -541,6 +536,7 @@ def export_part(name: str, geom: PartGeometry, out: Path) -> dict:
     com = sum(m * c for m, c, _ in props) / mass
     inertia = sum(i + m * (np.dot(c - com, c - com) * np.eye(3) - np.outer(c - com, c - com))
                   for m, c, i in props)
+    inertia = np.where(np.abs(inertia) < 1e-9 * np.trace(inertia), 0.0, inertia)  # fp noise
 
     verts = np.vstack([m.vertices for m in meshes.values()])
     rest_rot = quat_to_mat(geom.rest_quat)
@@ -551,7 +547,7 @@ def export_part(name: str, geom: PartGeometry, out: Path) -> dict:
     y_tcp = y_tcp - np.dot(y_tcp, z_tcp) * z_tcp
     y_tcp /= np.linalg.norm(y_tcp)
     grasp_quat = mat_to_quat(np.column_stack([np.cross(y_tcp, z_tcp), y_tcp, z_tcp]))
-    assert (rest_rot @ grasp_pos)[2] + rest_height >= 0.012, f"{name}: grasp too low"
+    _require((rest_rot @ grasp_pos)[2] + rest_height >= 0.012, f"{name}: grasp pads would hit the table")
 
     materials = list(meshes)
     for mat, mesh in meshes.items():

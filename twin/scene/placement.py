@@ -43,7 +43,7 @@ class WorkArea:
         """The work area marked by a box site in the model (site centre and half sizes)."""
         s = model.site(site)
         (cx, cy, cz), (hx, hy, hz) = s.pos, s.size
-        return cls(cx - hx, cx + hx, cy - hy, cy + hy, cz - hz)
+        return cls(float(cx - hx), float(cx + hx), float(cy - hy), float(cy + hy), float(cz - hz))
 
 
 def check_fits(infos: Sequence[PartInfo], area: WorkArea) -> None:

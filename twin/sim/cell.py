@@ -25,11 +25,14 @@ from twin.scene.compose import (
     compile_cell,
     part_prefix,
 )
-from twin.scene.placement import WorkArea, random_drop_poses
+from twin.scene.placement import WorkArea, check_fits, random_drop_poses
 
 #: Speeds below which a part counts as at rest: [m/s] and [rad/s].
 REST_LINEAR_SPEED = 0.005
 REST_ANGULAR_SPEED = 0.05
+#: Fall speed [m/s] the settling damping allows, and its spin decay rate [1/s].
+SETTLE_TERMINAL_SPEED = 0.7
+SETTLE_SPIN_DECAY = 5.0
 
 
 @dataclass(frozen=True)
@@ -107,6 +110,9 @@ class SimCell:
         if poses is not None and len(poses) != len(part_classes):
             raise SceneError(f"got {len(poses)} poses for {len(part_classes)} parts; give one pose (or None) per part")
         infos = [part_info(c) for c in part_classes]
+        if poses is None or any(p is None for p in poses):
+            # before compiling the parts: a huge model would exhaust MuJoCo's memory first
+            check_fits(infos, WorkArea.from_model(compile_cell([]).model))
         sim = cls(compile_cell(part_classes))
         random_poses = random_drop_poses(infos, WorkArea.from_model(sim.model), np.random.default_rng(seed))
         for part, drop in zip(sim.parts, random_poses):
@@ -173,10 +179,35 @@ class SimCell:
         """Advance the physics ``n`` timesteps."""
         mujoco.mj_step(self.model, self.data, nstep=n)
 
-    def settle(self, max_time: float = 5.0, min_time: float = 0.3, check_every: float = 0.05) -> SettleReport:
-        """Simulate until every part is at rest for two checks in a row, or ``max_time`` [s] passes."""
-        dt = self.model.opt.timestep
-        chunk = max(1, round(check_every / dt))
+    def settle(self, max_time: float = 5.0) -> SettleReport:
+        """Let the parts fall and come to rest; returns when every part is at rest.
+
+        Phase 1 adds damping to the parts' free joints so that they fall no faster than
+        SETTLE_TERMINAL_SPEED: MuJoCo has no continuous collision detection, and a thin part
+        (the screwdriver shaft is 6 mm) falling several millimetres per step would tunnel into
+        another part. Phase 2 removes the damping and checks that the parts stay at rest under
+        the plain physics.
+
+        Args:
+            max_time: Simulated time budget of each phase [s].
+        """
+        damping = self.model.dof_damping.copy()
+        for p in self.parts:
+            mass = self.model.body_subtreemass[p.body_id]
+            inertia = self.model.body_inertia[p.body_id].max()
+            self.model.dof_damping[p.dof_adr : p.dof_adr + 3] = mass * 9.81 / SETTLE_TERMINAL_SPEED
+            self.model.dof_damping[p.dof_adr + 3 : p.dof_adr + 6] = inertia * SETTLE_SPIN_DECAY
+        t0 = self.data.time
+        try:
+            self._run_until_rest(max_time)
+        finally:
+            self.model.dof_damping[:] = damping
+        at_rest, max_speed = self._run_until_rest(max_time, min_time=0.2)
+        return SettleReport(time=self.data.time - t0, at_rest=at_rest, max_speed=max_speed)
+
+    def _run_until_rest(self, max_time: float, min_time: float = 0.1, check_every: float = 0.05) -> tuple[bool, float]:
+        """Step until every part is at rest at two checks in a row (after ``min_time``) or ``max_time`` passes."""
+        chunk = max(1, round(check_every / self.model.opt.timestep))
         t0 = self.data.time
         quiet = 0
         speeds = np.zeros((0, 2))
@@ -187,8 +218,7 @@ class SimCell:
             quiet = quiet + 1 if still else 0
             if quiet >= 2 and self.data.time - t0 >= min_time:
                 break
-        max_speed = float(speeds[:, 0].max()) if speeds.size else 0.0
-        return SettleReport(time=self.data.time - t0, at_rest=quiet >= 2, max_speed=max_speed)
+        return quiet >= 2, float(speeds[:, 0].max()) if speeds.size else 0.0
 
     def max_part_penetration(self) -> float:
         """Deepest penetration [m] (positive) of any contact that involves a part, 0 if none."""
