@@ -10,7 +10,10 @@
      centre with the sign flipped
      (checked by render tests): (320 - 314, 240 - 238) px.
   2. Rendering: no shadows and no multisampling (10x cost on a software rasteriser, and clean
-     segmentation ids need offsamples 0); headlight plus two directional lights.
+     segmentation ids need offsamples 0); headlight plus two directional lights; the offscreen
+     buffer is the camera's 640 x 480 (a larger one costs every pass a larger clear).
+     The floor and table top are geom group 1 (background surfaces): the camera's segmentation
+     pass hides that group.
   3. Contacts: elliptic friction cones and impratio 10 for slip-free grasps; implicitfast.
 -->
 <mujoco model="sorting_cell">
@@ -20,7 +23,7 @@
   <statistic center="0.35 0 0.1" extent="1.6"/>
 
   <visual>
-    <global offwidth="1280" offheight="960" azimuth="150" elevation="-30"/>
+    <global offwidth="640" offheight="480" azimuth="150" elevation="-30"/>
     <quality shadowsize="0" offsamples="0"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.45 0.45 0.45" specular="0.1 0.1 0.1"/>
     <map znear="0.01" zfar="20"/>
@@ -63,12 +66,12 @@
            diffuse="0.45 0.45 0.45" specular="0.2 0.2 0.2"/>
     <light name="fill" pos="0.2 0.8 1.4" dir="0.1 -0.5 -1" directional="true" castshadow="false"
            diffuse="0.25 0.25 0.27" specular="0.05 0.05 0.05"/>
-    <geom name="floor" type="plane" size="0 0 0.05" pos="0 0 -0.8" material="floor" class="cell_collision"/>
+    <geom name="floor" type="plane" size="0 0 0.05" pos="0 0 -0.8" material="floor" class="cell_collision" group="1"/>
 
     <!-- Workstation table: 1.5 x 1.4 m, top surface at z = 0. -->
     <body name="table">
       <geom name="table_top" type="box" size="0.75 0.7 0.02" pos="0.3 0 -0.02" material="tabletop"
-            class="cell_collision" group="2"/>
+            class="cell_collision" group="1"/>
       <geom class="cell_visual" type="box" size="0.03 0.03 0.39" pos="-0.4 -0.65 -0.43" material="table_frame"/>
       <geom class="cell_visual" type="box" size="0.03 0.03 0.39" pos="-0.4 0.65 -0.43" material="table_frame"/>
       <geom class="cell_visual" type="box" size="0.03 0.03 0.39" pos="1.0 -0.65 -0.43" material="table_frame"/>

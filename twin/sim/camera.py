@@ -18,6 +18,8 @@ from twin.sim.depth_noise import DepthNoise
 
 #: MuJoCo camera frame (x right, y up, looks along -z) -> OpenCV camera frame (x right, y down, z forward).
 _MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
+#: Geom group of the background surfaces (floor, table top) in scene.xml.
+BACKGROUND_GROUP = 1
 
 
 def camera_intrinsics(model: mujoco.MjModel, camera: int | str = CAMERA_NAME) -> CameraIntrinsics:
@@ -73,6 +75,11 @@ class SimCamera(Camera):
         self._gl.make_current()
         self._scene = mujoco.MjvScene(model, maxgeom=max(1000, 2 * model.ngeom))
         self._option = mujoco.MjvOption()
+        # The segmentation pass leaves out group 1 (floor and table top): nothing lies beneath
+        # them, so their pixels are background either way, and skipping the full-view fill makes
+        # that pass cheaper on a software rasteriser.
+        self._seg_option = mujoco.MjvOption()
+        self._seg_option.geomgroup[BACKGROUND_GROUP] = 0
         self._con = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_150)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._con)
         self._con.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
@@ -108,7 +115,7 @@ class SimCamera(Camera):
         self._update()
         mujoco.mjr_render(self._rect, self._scene, self._con)
         mujoco.mjr_readPixels(self._rgb, None, self._rect, self._con)
-        return np.flipud(self._rgb).copy()
+        return self._rgb[::-1].copy()
 
     def capture(self, rng: np.random.Generator | None = None) -> Frame:
         """Render a labelled frame of the cell's current state.
@@ -119,8 +126,8 @@ class SimCamera(Camera):
         self._update()
         mujoco.mjr_render(self._rect, self._scene, self._con)
         mujoco.mjr_readPixels(self._rgb, self._zbuf, self._rect, self._con)
-        rgb = np.flipud(self._rgb).copy()
-        depth = self._metric_depth(np.flipud(self._zbuf))
+        rgb = self._rgb[::-1].copy()  # OpenGL rows run bottom-up
+        depth = self._metric_depth(self._zbuf[::-1])
         if self.depth_noise is not None:
             depth = self.depth_noise.apply(depth, rng if rng is not None else np.random.default_rng(0))
         seg = self._render_segmentation() if self.segmentation else None
@@ -135,14 +142,14 @@ class SimCamera(Camera):
 
     # ---- internals ----------------------------------------------------------------------------
 
-    def _update(self) -> None:
+    def _update(self, option: mujoco.MjvOption | None = None) -> None:
         self._gl.make_current()
         mujoco.mjv_updateScene(
-            self.cell.model, self.cell.data, self._option, None, self._mjcam, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+            self.cell.model, self.cell.data, option or self._option, None, self._mjcam, mujoco.mjtCatBit.mjCAT_ALL, self._scene
         )
 
     def _metric_depth(self, zbuf: np.ndarray) -> np.ndarray:
-        depth = (self._depth_a / (zbuf.astype(np.float64) + self._depth_b)).astype(np.float32)
+        depth = np.float32(self._depth_a) / (zbuf + np.float32(self._depth_b))
         depth[zbuf <= 0.0] = 0.0  # nothing hit before the far plane: no reading
         return depth
 
@@ -152,6 +159,7 @@ class SimCamera(Camera):
         return self._segment(np.arange(-1, self.cell.model.ngeom, dtype=np.int32), offset=1)
 
     def _render_segmentation(self) -> np.ndarray:
+        self._update(self._seg_option)
         return self._segment(np.concatenate([[0], self._geom_label]).astype(np.uint16), offset=1)
 
     def _segment(self, table: np.ndarray, offset: int) -> np.ndarray:
@@ -174,7 +182,8 @@ class SimCamera(Camera):
             g = geoms[i]
             if g.objtype == mujoco.mjtObj.mjOBJ_GEOM and g.segid >= 0:
                 lut[g.segid + 1] = table[g.objid + offset]
-        seg = self._seg.astype(np.uint32)
+        if ngeom < 255:  # every id fits the red channel: skip decoding green and blue
+            return lut[self._seg[::-1, :, 0]]
+        seg = self._seg[::-1].astype(np.uint32)
         segid = seg[:, :, 0] | (seg[:, :, 1] << 8) | (seg[:, :, 2] << 16)
-        np.minimum(segid, ngeom, out=segid)
-        return np.flipud(lut[segid]).copy()
+        return lut[np.minimum(segid, ngeom)]

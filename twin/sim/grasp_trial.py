@@ -22,6 +22,8 @@ from twin.sim.cell import SimCell
 READY_QPOS = np.array([np.pi, -1.2, 1.5, -1.9, -np.pi / 2, 0.0])
 #: Gripper command when fully closed [m of total finger travel].
 GRIP_CLOSED = 0.09
+#: Time [s] for the arm servos (time constant kv/kp = 0.2 s) to close in on a target.
+SERVO_SETTLE = 1.0
 
 
 @dataclass(frozen=True)
@@ -110,7 +112,8 @@ def grasp_and_hold(
     sim.data.qvel[:] = 0.0
     sim.step(round(0.2 / sim.model.opt.timestep))
     _follow(sim, _vertical_path(ik, T_pre, -0.10, pre.q), duration=1.0)
-    sim.step(round(0.2 / sim.model.opt.timestep))
+    # The arm servos lag by kv/kp = 0.2 s: let the TCP arrive before closing.
+    sim.step(round(SERVO_SETTLE / sim.model.opt.timestep))
     sim.data.ctrl[sim.grip_actuator_id] = GRIP_CLOSED
     sim.step(round(0.8 / sim.model.opt.timestep))
     T_tcp_part_0 = invert(sim.tcp_pose()) @ sim.part_pose(0)
@@ -119,11 +122,12 @@ def grasp_and_hold(
     _follow(sim, _vertical_path(ik, T_grasp, lift, q_grasp), duration=1.5)
     sim.step(round(hold / sim.model.opt.timestep))
     T_tcp_part_1 = invert(sim.tcp_pose()) @ sim.part_pose(0)
-    finger = sim.data.qpos[sim.model.jnt_qposadr[sim.model.joint("gripper/left_finger_joint").id]]
+    finger = sim.model.joint("gripper/left_finger_joint")
+    q_finger = sim.data.qpos[finger.qposadr[0]]
     return GraspTrialResult(
         cls=cls,
         lifted=float(sim.part_pose(0)[2, 3] - z0),
         slip=float(np.linalg.norm(T_tcp_part_1[:3, 3] - T_tcp_part_0[:3, 3])),
         slip_rotation=rotation_angle(T_tcp_part_0[:3, :3].T @ T_tcp_part_1[:3, :3]),
-        grip_width=float(2 * (0.045 - finger)),
+        grip_width=float(2 * (finger.range[1] - q_finger)),
     )
