@@ -47,14 +47,21 @@ def median_seconds(fn: Callable[[], object], repeats: int) -> float:
 
 def record(benchmark: str, result: dict, summary: str) -> None:
     """Print the JSON result and add a row to benchmarks/RESULTS.md (newest last)."""
-    result = {"benchmark": benchmark, "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"), "machine": machine(), **result}
+    result = {
+        "benchmark": benchmark,
+        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        "machine": machine(),
+        **result,
+    }
     print(json.dumps(result, indent=2))
     m = result["machine"]
-    row = f"| {result['date'][:10]} | {benchmark} | {summary} | {m['cpu']}, {m['cores']} cores, MuJoCo {m['mujoco']}, GL {m['gl']} |\n"
+    where = f"{m['cpu']}, {m['cores']} cores, MuJoCo {m['mujoco']}, GL {m['gl']}"
+    row = f"| {result['date'][:10]} | {benchmark} | {summary} | {where} |\n"
     if not RESULTS.exists():
         RESULTS.write_text(
             "# Benchmark results\n\nRows are appended by the scripts in this folder (newest last). "
-            "Medians; ratios are measured within one run.\n\n| date | benchmark | result | machine |\n|---|---|---|---|\n"
+            "Medians; ratios are measured within one run.\n\n"
+            "| date | benchmark | result | machine |\n|---|---|---|---|\n"
         )
     with RESULTS.open("a") as f:
         f.write(row)

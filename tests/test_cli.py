@@ -17,13 +17,21 @@ from twin.cli import main
 
 
 def run_cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "twin.cli", *args], capture_output=True, text=True, env=env, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "twin.cli", *args], capture_output=True, text=True, env=env, timeout=300
+    )
 
 
 def test_scene_writes_every_output(tmp_path: Path) -> None:
     out = tmp_path / "scene"
     assert main(["scene", "--parts", "3", "--seed", "5", "--out", str(out), "--json", str(tmp_path / "s.json")]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["camera.json", "depth.png", "parts.json", "rgb.png", "segmentation.png"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "camera.json",
+        "depth.png",
+        "parts.json",
+        "rgb.png",
+        "segmentation.png",
+    ]
     rgb = cv2.imread(str(out / "rgb.png"), cv2.IMREAD_UNCHANGED)
     depth = cv2.imread(str(out / "depth.png"), cv2.IMREAD_UNCHANGED)
     seg = cv2.imread(str(out / "segmentation.png"), cv2.IMREAD_UNCHANGED)

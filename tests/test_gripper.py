@@ -18,8 +18,16 @@ from twin.sim.grasp_trial import READY_QPOS
 
 def _pad_gap(model: mujoco.MjModel, data: mujoco.MjData) -> float:
     """Distance between the inner pad faces [m] (y axis of the gripper frame)."""
-    left = [g for g in range(model.ngeom) if model.geom_bodyid[g] == model.body("left_finger").id and model.geom_priority[g] == 1]
-    right = [g for g in range(model.ngeom) if model.geom_bodyid[g] == model.body("right_finger").id and model.geom_priority[g] == 1]
+    left = [
+        g
+        for g in range(model.ngeom)
+        if model.geom_bodyid[g] == model.body("left_finger").id and model.geom_priority[g] == 1
+    ]
+    right = [
+        g
+        for g in range(model.ngeom)
+        if model.geom_bodyid[g] == model.body("right_finger").id and model.geom_priority[g] == 1
+    ]
     y_left = min(data.geom_xpos[g][1] - model.geom_size[g][1] for g in left)
     y_right = max(data.geom_xpos[g][1] + model.geom_size[g][1] for g in right)
     return y_left - y_right
@@ -58,7 +66,9 @@ def test_squeeze_force_saturates_at_the_force_limit() -> None:
 
 def test_marker_is_detected_where_the_marker_site_is() -> None:
     sim = SimCell(compile_cell([]))
-    result = ArmIK().solve(make_transform(np.diag([1.0, -1.0, -1.0]) @ rotation_about_z(0.3), [0.45, 0.0, 0.35]), READY_QPOS)
+    result = ArmIK().solve(
+        make_transform(np.diag([1.0, -1.0, -1.0]) @ rotation_about_z(0.3), [0.45, 0.0, 0.35]), READY_QPOS
+    )
     assert result.converged
     sim.data.qpos[sim.arm_qpos_adr] = result.q
     mujoco.mj_forward(sim.model, sim.data)
@@ -72,7 +82,9 @@ def test_marker_is_detected_where_the_marker_site_is() -> None:
     assert ids is not None and ids.ravel().tolist() == [int(sim.model.numeric("gripper/marker_id").data[0])]
     half = sim.model.numeric("gripper/marker_length").data[0] / 2
     obj = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]])
-    ok, rvec, tvec = cv2.solvePnP(obj, corners[0].reshape(4, 2), frame.intrinsics.K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE)
+    ok, rvec, tvec = cv2.solvePnP(
+        obj, corners[0].reshape(4, 2), frame.intrinsics.K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
+    )
     assert ok
     T_base_marker = T_base_camera @ make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel())
     site = sim.model.site("gripper/marker").id

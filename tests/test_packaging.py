@@ -18,7 +18,18 @@ def test_source_tree_assets_are_found() -> None:
 
 def test_wheel_carries_the_assets_and_finds_them(tmp_path: Path) -> None:
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(ROOT)],
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "--no-deps",
+            "--no-build-isolation",
+            "-q",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
         check=True,
         capture_output=True,
         timeout=300,
@@ -32,7 +43,12 @@ def test_wheel_carries_the_assets_and_finds_them(tmp_path: Path) -> None:
     # Import the unpacked wheel in a clean interpreter, away from the source tree.
     code = "import twin.assets as a; print(a.mjcf_dir())"
     result = subprocess.run(
-        [sys.executable, "-c", code], cwd=tmp_path, env={"PYTHONPATH": str(tmp_path / "site"), "PATH": ""},
-        capture_output=True, text=True, check=True, timeout=60,
+        [sys.executable, "-c", code],
+        cwd=tmp_path,
+        env={"PYTHONPATH": str(tmp_path / "site"), "PATH": ""},
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=60,
     )
     assert Path(result.stdout.strip()) == tmp_path / "site" / "twin" / "_assets" / "mjcf"

@@ -38,8 +38,7 @@ def _files(root: Path) -> list[str]:
 
 def _visual(name: str) -> dict[str, trimesh.Trimesh]:
     prefix = f"{name}_visual_"
-    return {p.stem[len(prefix):]: trimesh.load(p) for p in
-            sorted((PARTS_DIR / "meshes").glob(f"{prefix}*.stl"))}
+    return {p.stem[len(prefix) :]: trimesh.load(p) for p in sorted((PARTS_DIR / "meshes").glob(f"{prefix}*.stl"))}
 
 
 def _collision(name: str, count: int) -> list[trimesh.Trimesh]:
@@ -86,8 +85,7 @@ def test_drop_settles_in_rest_pose(name: str, manifest: dict) -> None:
     world = mujoco.MjSpec()
     world.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[0.5, 0.5, 0.01])
     part = mujoco.MjSpec.from_file(str(PARTS_DIR / f"{name}.xml"))
-    frame = world.worldbody.add_frame(pos=[0.0, 0.0, entry["rest_height"] + DROP_HEIGHT],
-                                      quat=entry["rest_quat"])
+    frame = world.worldbody.add_frame(pos=[0.0, 0.0, entry["rest_height"] + DROP_HEIGHT], quat=entry["rest_quat"])
     body = frame.attach_body(part.body(name), "part/", "")
     body.add_freejoint()
     model = world.compile()

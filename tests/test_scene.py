@@ -34,9 +34,11 @@ def spread_cell():
     """One part of each class at rest, spread over the work area so that none occludes another."""
     xy = [(0.40, -0.14), (0.40, 0.0), (0.40, 0.14), (0.62, -0.14), (0.62, 0.0), (0.62, 0.14)]
     poses = []
-    for cls, (x, y) in zip(PART_CLASSES, xy):
+    for cls, (x, y) in zip(PART_CLASSES, xy, strict=True):
         info = part_info(cls)
-        poses.append(make_transform(rotation_about_z(0.4) @ quat_to_mat(info.rest_quat), [x, y, info.rest_height + 0.002]))
+        poses.append(
+            make_transform(rotation_about_z(0.4) @ quat_to_mat(info.rest_quat), [x, y, info.rest_height + 0.002])
+        )
     sim = SimCell.build(list(PART_CLASSES), poses=poses)
     cam = SimCamera(sim)
     yield sim, cam, cam.capture()
@@ -93,7 +95,7 @@ def test_twelve_random_parts_settle_without_deep_penetration() -> None:
 def test_random_drop_is_seeded() -> None:
     a = SimCell.build(["valve", "elbow", "screwdriver"], seed=4)
     b = SimCell.build(["valve", "elbow", "screwdriver"], seed=4)
-    for Ta, Tb in zip(a.part_poses(), b.part_poses()):
+    for Ta, Tb in zip(a.part_poses(), b.part_poses(), strict=True):
         np.testing.assert_array_equal(Ta, Tb)
 
 

@@ -92,8 +92,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=_seed, default=0, help="random seed (integer, default 0)")
     p.add_argument("--parts", type=_positive_int, default=6, help="number of parts to drop (default 6)")
-    p.add_argument("--classes", nargs="+", choices=PART_CLASSES, metavar="CLASS",
-                   help=f"classes to draw parts from (default all): {', '.join(PART_CLASSES)}")
+    p.add_argument(
+        "--classes",
+        nargs="+",
+        choices=PART_CLASSES,
+        metavar="CLASS",
+        help=f"classes to draw parts from (default all): {', '.join(PART_CLASSES)}",
+    )
     p.add_argument("--out", type=Path, default=Path("out/scene"), help="output folder (default out/scene)")
     p.add_argument("--depth-noise", action="store_true", help="apply the D435 depth noise model")
     p.add_argument("--rerun", type=Path, metavar="FILE", help="also log the cell and the frame to this .rrd file")

@@ -73,15 +73,31 @@ class CellLogger:
             pos, quat, size = m.geom_pos[g], _xyzw(m.geom_quat[g]), m.geom_size[g]
             kind = m.geom_type[g]
             if kind == _GeomType.mjGEOM_BOX:
-                item = rr.Boxes3D(half_sizes=[size], centers=[pos], quaternions=[quat], colors=[color], fill_mode="solid")
+                item = rr.Boxes3D(
+                    half_sizes=[size], centers=[pos], quaternions=[quat], colors=[color], fill_mode="solid"
+                )
             elif kind == _GeomType.mjGEOM_CYLINDER:
-                item = rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], centers=[pos], quaternions=[quat], colors=[color], fill_mode="solid")
+                item = rr.Cylinders3D(
+                    lengths=[2 * size[1]],
+                    radii=[size[0]],
+                    centers=[pos],
+                    quaternions=[quat],
+                    colors=[color],
+                    fill_mode="solid",
+                )
             elif kind == _GeomType.mjGEOM_CAPSULE:
                 # rerun capsules start at their translation and extend along +z
                 R = np.empty(9)
                 mujoco.mju_quat2Mat(R, m.geom_quat[g])
                 start = pos - R.reshape(3, 3)[:, 2] * size[1]
-                item = rr.Capsules3D(lengths=[2 * size[1]], radii=[size[0]], translations=[start], quaternions=[quat], colors=[color], fill_mode="solid")
+                item = rr.Capsules3D(
+                    lengths=[2 * size[1]],
+                    radii=[size[0]],
+                    translations=[start],
+                    quaternions=[quat],
+                    colors=[color],
+                    fill_mode="solid",
+                )
             elif kind == _GeomType.mjGEOM_SPHERE:
                 item = rr.Ellipsoids3D(half_sizes=[[size[0]] * 3], centers=[pos], colors=[color], fill_mode="solid")
             elif kind == _GeomType.mjGEOM_MESH:
@@ -91,7 +107,9 @@ class CellLogger:
                 R = np.empty(9)
                 mujoco.mju_quat2Mat(R, m.geom_quat[g])
                 verts = m.mesh_vert[v0 : v0 + nv] @ R.reshape(3, 3).T + pos
-                item = rr.Mesh3D(vertex_positions=verts, triangle_indices=m.mesh_face[f0 : f0 + nf], albedo_factor=color)
+                item = rr.Mesh3D(
+                    vertex_positions=verts, triangle_indices=m.mesh_face[f0 : f0 + nf], albedo_factor=color
+                )
             else:  # planes and height fields are not drawn
                 continue
             self.rec.log(path, item, static=True)
@@ -102,7 +120,9 @@ class CellLogger:
         self.rec.set_time("sim_time", duration=float(d.time))
         m = self.sim.model
         for b in self._bodies:
-            self.rec.log(f"cell/{_entity(m.body(b).name)}", rr.Transform3D(translation=d.xpos[b], quaternion=_xyzw(d.xquat[b])))
+            self.rec.log(
+                f"cell/{_entity(m.body(b).name)}", rr.Transform3D(translation=d.xpos[b], quaternion=_xyzw(d.xquat[b]))
+            )
 
     def log_frame(self, frame: Frame, T_base_camera: np.ndarray) -> None:
         """Log a camera frame (RGB, depth, segmentation) with the camera pose and intrinsics."""
@@ -113,7 +133,9 @@ class CellLogger:
         intr = frame.intrinsics
         self.rec.log(
             "cell/camera",
-            rr.Pinhole(image_from_camera=intr.K, width=intr.width, height=intr.height, camera_xyz=rr.ViewCoordinates.RDF),
+            rr.Pinhole(
+                image_from_camera=intr.K, width=intr.width, height=intr.height, camera_xyz=rr.ViewCoordinates.RDF
+            ),
         )
         self.rec.log("cell/camera/rgb", rr.Image(frame.rgb))
         self.rec.log("cell/camera/depth", rr.DepthImage(frame.depth, meter=1.0))

@@ -11,7 +11,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import mink
-import mujoco
 import numpy as np
 import numpy.typing as npt
 
@@ -79,12 +78,16 @@ class ArmIK:
         sid = self.model.site(TCP_SITE).id
         data = self.configuration.data
         pos_err = rot_err = np.inf
-        for it in range(1, self.max_iterations + 1):
-            vel = mink.solve_ik(self.configuration, [self.tcp_task, self.posture_task], self.dt, "daqp", limits=self.limits)
+        iterations = 0
+        while iterations < self.max_iterations:
+            iterations += 1
+            vel = mink.solve_ik(
+                self.configuration, [self.tcp_task, self.posture_task], self.dt, "daqp", limits=self.limits
+            )
             self.configuration.integrate_inplace(vel, self.dt)
             pos_err = float(np.linalg.norm(data.site_xpos[sid] - T[:3, 3]))
             rot_err = rotation_angle(data.site_xmat[sid].reshape(3, 3).T @ T[:3, :3])
             if pos_err < self.position_tolerance and rot_err < self.rotation_tolerance:
                 break
         converged = pos_err < self.position_tolerance and rot_err < self.rotation_tolerance
-        return IKResult(self.configuration.q[self._arm_qpos].copy(), converged, pos_err, rot_err, it)
+        return IKResult(self.configuration.q[self._arm_qpos].copy(), converged, pos_err, rot_err, iterations)

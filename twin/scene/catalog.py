@@ -80,10 +80,14 @@ def _manifest() -> dict:
     try:
         manifest = json.loads(path.read_text())
     except (OSError, json.JSONDecodeError) as exc:
-        raise AssetError(f"part manifest {path} is unreadable ({exc}); regenerate it with python -m twin.scene.partgen") from exc
+        raise AssetError(
+            f"part manifest {path} is unreadable ({exc}); regenerate it with python -m twin.scene.partgen"
+        ) from exc
     missing = [name for name in PART_CLASSES if name not in manifest]
     if missing:
-        raise AssetError(f"part manifest {path} lacks classes {missing}; regenerate it with python -m twin.scene.partgen")
+        raise AssetError(
+            f"part manifest {path} lacks classes {missing}; regenerate it with python -m twin.scene.partgen"
+        )
     return manifest
 
 

@@ -109,8 +109,9 @@ def loft(axis, origin, stations, sides: int = SEG, phase: float = 0.0) -> mf.Man
     return mf.Manifold.hull_points(pts)
 
 
-def cylinder(axis, origin, s0: float, s1: float, r: float, sides: int = SEG,
-             phase: float = 0.0, chamfer: float = 0.0) -> mf.Manifold:
+def cylinder(
+    axis, origin, s0: float, s1: float, r: float, sides: int = SEG, phase: float = 0.0, chamfer: float = 0.0
+) -> mf.Manifold:
     """Prism of a ``sides``-gon of circumradius ``r`` from s0 to s1 [mm], optional end chamfers."""
     if chamfer <= 0.0:
         return loft(axis, origin, [(s0, r), (s1, r)], sides, phase)
@@ -118,8 +119,7 @@ def cylinder(axis, origin, s0: float, s1: float, r: float, sides: int = SEG,
     return loft(axis, origin, [(s0, r - c), (s0 + c, r), (s1 - c, r), (s1, r - c)], sides, phase)
 
 
-def hex_prism(axis, origin, s0: float, s1: float, across_flats: float,
-              phase: float = 0.0) -> mf.Manifold:
+def hex_prism(axis, origin, s0: float, s1: float, across_flats: float, phase: float = 0.0) -> mf.Manifold:
     """Hexagonal prism [mm]; with phase 0 two flats face +-v (up/down for a horizontal axis)."""
     return cylinder(axis, origin, s0, s1, across_flats / np.sqrt(3.0), 6, phase)
 
@@ -141,8 +141,9 @@ def union(solids) -> mf.Manifold:
     return mf.Manifold.batch_boolean(list(solids), mf.OpType.Add)
 
 
-def swept_tube(centres: np.ndarray, radials: np.ndarray, normal, r_out: float, r_in: float,
-               sides: int = SEG) -> tuple[mf.Manifold, list[np.ndarray]]:
+def swept_tube(
+    centres: np.ndarray, radials: np.ndarray, normal, r_out: float, r_in: float, sides: int = SEG
+) -> tuple[mf.Manifold, list[np.ndarray]]:
     """Hollow tube swept through rings (planar path) [mm]; returns solid and outer rings.
 
     Ring j is centred at ``centres[j]`` and spanned by ``radials[j]`` and ``normal``.
@@ -179,8 +180,17 @@ def swept_tube(centres: np.ndarray, radials: np.ndarray, normal, r_out: float, r
     return mf.Manifold(mesh), outer
 
 
-def bolt(centre_xy, z_head: float, z_nut: float, shank_r: float, across_flats: float,
-         head_h: float, nut_h: float, tail: float, phase: float) -> mf.Manifold:
+def bolt(
+    centre_xy,
+    z_head: float,
+    z_nut: float,
+    shank_r: float,
+    across_flats: float,
+    head_h: float,
+    nut_h: float,
+    tail: float,
+    phase: float,
+) -> mf.Manifold:
     """Hex bolt along z: head on top from z_head, nut below z_nut, shank ``tail`` past the nut."""
     o = (centre_xy[0], centre_xy[1], 0.0)
     head = hex_prism((0, 0, 1), o, z_head, z_head + head_h, across_flats, phase)
@@ -206,18 +216,23 @@ def build_screwdriver() -> PartGeometry:
     tip_w, tip_t = 6.0, 0.8  # flat tip width (along y) and thickness [mm]
 
     r8 = handle_af / 2.0 / np.cos(np.pi / 8)  # octagon circumradius
-    profile = [(0.0, 0.3), (1.5, 0.6), (4.0, 0.82), (8.0, 0.95), (13.0, 1.0),  # domed end
-               (82.0, 1.0), (90.0, 0.9), (handle_len, 0.68)]  # front taper to the ferrule
+    profile = [
+        (0.0, 0.3),
+        (1.5, 0.6),
+        (4.0, 0.82),
+        (8.0, 0.95),
+        (13.0, 1.0),  # domed end
+        (82.0, 1.0),
+        (90.0, 0.9),
+        (handle_len, 0.68),
+    ]  # front taper to the ferrule
     handle = loft(x_axis, (0, 0, 0), [(x, s * r8) for x, s in profile], 8, np.pi / 8)
-    ferrule = loft(x_axis, (0, 0, 0), [(handle_len, ferrule_r0),
-                                       (handle_len + ferrule_len, ferrule_r1)], 24)
+    ferrule = loft(x_axis, (0, 0, 0), [(handle_len, ferrule_r0), (handle_len + ferrule_len, ferrule_r1)], 24)
     shaft = cylinder(x_axis, (0, 0, 0), shaft_x0, blade_x0, shaft_r, SEG_SMALL)
     tip = np.array([[tip_x, sy * tip_w / 2, sz * tip_t / 2] for sy in (-1, 1) for sz in (-1, 1)])
-    blade = mf.Manifold.hull_points(np.vstack([ring(x_axis, (0, 0, 0), blade_x0, shaft_r,
-                                                    SEG_SMALL), tip]))
+    blade = mf.Manifold.hull_points(np.vstack([ring(x_axis, (0, 0, 0), blade_x0, shaft_r, SEG_SMALL), tip]))
     steel = shaft + blade
-    exposed_shaft = cylinder(x_axis, (0, 0, 0), handle_len + ferrule_len - 1.0, blade_x0,
-                             shaft_r, SEG_SMALL)
+    exposed_shaft = cylinder(x_axis, (0, 0, 0), handle_len + ferrule_len - 1.0, blade_x0, shaft_r, SEG_SMALL)
     return PartGeometry(
         visual={"plastic_red": handle - shaft, "plastic_black": ferrule - shaft, "steel": steel},
         collision=[handle, ferrule, exposed_shaft, blade],
@@ -242,17 +257,20 @@ def build_valve() -> PartGeometry:
 
     o = (0.0, 0.0, 0.0)
     housing = cylinder(x_axis, o, -body_half, body_half, body_r) ^ box(
-        (-body_half, -body_r, -body_flat), (body_half, body_r, body_flat))
+        (-body_half, -body_r, -body_flat), (body_half, body_r, body_flat)
+    )
     hex_l = hex_prism(x_axis, o, -hex_end, -body_half + 1.0, hex_af)
     hex_r = hex_prism(x_axis, o, body_half - 1.0, hex_end, hex_af)
     boss = cylinder(z_axis, o, 10.0, boss_top, boss_r, 24)
     gland = hex_prism(z_axis, o, boss_top, gland_top, gland_af, np.pi / 6)
     stem = cylinder(z_axis, o, stem_z0, stem_top, stem_r, SEG_SMALL)
-    brass = union([housing, hex_l, hex_r, boss, gland]) - cylinder(
-        x_axis, o, -hex_end - 1, hex_end + 1, bore_r) - stem
-    lever = mf.Manifold.batch_hull([
-        cylinder(z_axis, o, lever_z0, lever_z1, 9.0, 24),
-        box((lever_end - 1.0, -lever_w / 2, lever_z0), (lever_end, lever_w / 2, lever_z1))])
+    brass = union([housing, hex_l, hex_r, boss, gland]) - cylinder(x_axis, o, -hex_end - 1, hex_end + 1, bore_r) - stem
+    lever = mf.Manifold.batch_hull(
+        [
+            cylinder(z_axis, o, lever_z0, lever_z1, 9.0, 24),
+            box((lever_end - 1.0, -lever_w / 2, lever_z0), (lever_end, lever_w / 2, lever_z1)),
+        ]
+    )
     nut = hex_prism(z_axis, o, lever_z1, nut_top, nut_af, np.pi / 6)
     grip = flat_bar((grip_x0 + grip_w / 2, 0), (grip_x1 - grip_w / 2, 0), grip_w, grip_z0, grip_z1)
     return PartGeometry(
@@ -310,8 +328,11 @@ def build_elbow() -> PartGeometry:
     radials = np.vstack([radial[:1], radial, radial[-1:]])
     solid, outer = swept_tube(centres, radials, (0, 0, 1), r_out, r_out - wall)
     step = bend_sections // collision_segments
-    groups = [[0, 1]] + [list(range(1 + i * step, 2 + (i + 1) * step))
-                         for i in range(collision_segments)] + [[len(outer) - 2, len(outer) - 1]]
+    groups = (
+        [[0, 1]]
+        + [list(range(1 + i * step, 2 + (i + 1) * step)) for i in range(collision_segments)]
+        + [[len(outer) - 2, len(outer) - 1]]
+    )
     pieces = [mf.Manifold.hull_points(np.vstack([outer[j] for j in g])) for g in groups]
     mid = bend_r * np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0])
     return PartGeometry(
@@ -339,13 +360,19 @@ def build_six_port_valve() -> PartGeometry:
     ports = [cylinder(a, o, port_s0, port_s1, port_r, 24, 0.0, 1.0) for a in axes]
     bores = [cylinder(a, o, port_s0 - 8.0, port_s1 + 1.0, port_bore_r, 24) for a in axes]
     cover = cylinder(z_axis, o, body_z1, cover_top, cover_r, SEG, 0.0, chamfer)
-    screws = [cylinder(z_axis, (x, y, 0), body_z1, body_z1 + screw_h, screw_r, 12)
-              for x, y, _ in bolt_ring(6, screw_pcd_r, 0.0)]
+    screws = [
+        cylinder(z_axis, (x, y, 0), body_z1, body_z1 + screw_h, screw_r, 12)
+        for x, y, _ in bolt_ring(6, screw_pcd_r, 0.0)
+    ]
     hub = cylinder(z_axis, o, cover_top, hub_top, hub_r, 24)
     lever = box((lever_x0, -lever_w / 2, lever_z0), (lever_x1, lever_w / 2, lever_z1))
     return PartGeometry(
-        visual={"plastic_grey": union([body] + ports) - union(bores), "plastic_black": cover,
-                "plastic_red": hub + lever, "steel": union(screws)},
+        visual={
+            "plastic_grey": union([body] + ports) - union(bores),
+            "plastic_black": cover,
+            "plastic_red": hub + lever,
+            "steel": union(screws),
+        },
         collision=[body, cover, hub, lever] + ports,
         grasp_point=(0.0, 0.0, (body_z1 + cover_top) / 2.0),  # across the top cover
         grasp_axis=(0.0, 1.0, 0.0),
@@ -364,8 +391,7 @@ def build_flange_coupling() -> PartGeometry:
     z_axis = (0, 0, 1)
     o = (0.0, 0.0, 0.0)
     ring_pos = bolt_ring(bolts, pcd_r, 45.0)
-    holes = union([cylinder(z_axis, (x, y, 0), -flange_t - 1, flange_t + 1, hole_r, SEG_SMALL)
-                   for x, y, _ in ring_pos])
+    holes = union([cylinder(z_axis, (x, y, 0), -flange_t - 1, flange_t + 1, hole_r, SEG_SMALL) for x, y, _ in ring_pos])
     discs, hubs = [], []
     for sign in (1.0, -1.0):  # top flange (+z), bottom flange (-z)
         z0, z1 = sorted((0.0, sign * flange_t))
@@ -374,12 +400,18 @@ def build_flange_coupling() -> PartGeometry:
         hubs.append(cylinder(z_axis, o, h0, h1, hub_r, SEG, 0.0, 1.0))
     bore = cylinder(z_axis, o, -flange_t - hub_len - 1, flange_t + hub_len + 1, bore_r)
     steel = union(discs + hubs) - bore - holes
-    bolt_solids = [bolt((x, y), flange_t, -flange_t, shank_r, bolt_af, head_h, nut_h, tail,
-                        a - np.pi / 6) for x, y, a in ring_pos]
-    bolt_hulls = [mf.Manifold.batch_hull([
-        hex_prism(z_axis, (x, y, 0), flange_t, flange_t + head_h, bolt_af, a - np.pi / 6),
-        hex_prism(z_axis, (x, y, 0), -flange_t - nut_h, -flange_t, bolt_af, a - np.pi / 6)])
-        for x, y, a in ring_pos]
+    bolt_solids = [
+        bolt((x, y), flange_t, -flange_t, shank_r, bolt_af, head_h, nut_h, tail, a - np.pi / 6) for x, y, a in ring_pos
+    ]
+    bolt_hulls = [
+        mf.Manifold.batch_hull(
+            [
+                hex_prism(z_axis, (x, y, 0), flange_t, flange_t + head_h, bolt_af, a - np.pi / 6),
+                hex_prism(z_axis, (x, y, 0), -flange_t - nut_h, -flange_t, bolt_af, a - np.pi / 6),
+            ]
+        )
+        for x, y, a in ring_pos
+    ]
     return PartGeometry(
         visual={"steel": steel, "steel_dark": union(bolt_solids)},
         collision=discs + hubs + bolt_hulls,
@@ -403,8 +435,7 @@ BUILDERS = {
 def _arrays(solid: mf.Manifold) -> tuple[np.ndarray, np.ndarray]:
     """Vertices [mm] and triangle indices of a solid."""
     mesh = solid.to_mesh64()
-    return np.asarray(mesh.vert_properties[:, :3], dtype=float), np.asarray(
-        mesh.tri_verts, dtype=np.int64)
+    return np.asarray(mesh.vert_properties[:, :3], dtype=float), np.asarray(mesh.tri_verts, dtype=np.int64)
 
 
 def stl_bytes(mesh: trimesh.Trimesh) -> bytes:
@@ -433,17 +464,25 @@ def _write(path: Path, data: bytes) -> None:
 def quat_to_mat(q) -> np.ndarray:
     """Rotation matrix of a unit quaternion (w, x, y, z)."""
     w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def mat_to_quat(m: np.ndarray) -> np.ndarray:
     """Canonical unit quaternion (w, x, y, z) of a rotation matrix (Bar-Itzhack)."""
-    k = np.array([[m[0, 0] - m[1, 1] - m[2, 2], m[1, 0] + m[0, 1], m[2, 0] + m[0, 2], m[2, 1] - m[1, 2]],
-                  [m[1, 0] + m[0, 1], m[1, 1] - m[0, 0] - m[2, 2], m[2, 1] + m[1, 2], m[0, 2] - m[2, 0]],
-                  [m[2, 0] + m[0, 2], m[2, 1] + m[1, 2], m[2, 2] - m[0, 0] - m[1, 1], m[1, 0] - m[0, 1]],
-                  [m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], m[0, 0] + m[1, 1] + m[2, 2]]])
+    k = np.array(
+        [
+            [m[0, 0] - m[1, 1] - m[2, 2], m[1, 0] + m[0, 1], m[2, 0] + m[0, 2], m[2, 1] - m[1, 2]],
+            [m[1, 0] + m[0, 1], m[1, 1] - m[0, 0] - m[2, 2], m[2, 1] + m[1, 2], m[0, 2] - m[2, 0]],
+            [m[2, 0] + m[0, 2], m[2, 1] + m[1, 2], m[2, 2] - m[0, 0] - m[1, 1], m[1, 0] - m[0, 1]],
+            [m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1], m[0, 0] + m[1, 1] + m[2, 2]],
+        ]
+    )
     vals, vecs = np.linalg.eigh(k / 3.0)
     x, y, z, w = vecs[:, np.argmax(vals)]
     q = np.where(np.abs([w, x, y, z]) < 1e-12, 0.0, [w, x, y, z])  # drop fp noise
@@ -465,38 +504,69 @@ def _sig(x: float, digits: int = 8) -> float:
     return float(f"{float(x):.{digits - 1}e}") + 0.0
 
 
-def _mjcf(name: str, materials: list[str], n_collision: int, mass: float, com: np.ndarray,
-          inertia: np.ndarray, grasp_pos: np.ndarray, grasp_quat: np.ndarray) -> str:
+def _mjcf(
+    name: str,
+    materials: list[str],
+    n_collision: int,
+    mass: float,
+    com: np.ndarray,
+    inertia: np.ndarray,
+    grasp_pos: np.ndarray,
+    grasp_quat: np.ndarray,
+) -> str:
     """Standalone MJCF text of one part (meshes referenced relative to ``meshes/``)."""
     full = [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]]
-    lines = [f"<!-- Generated by twin.scene.partgen: do not edit; regenerate with python -m twin.scene.partgen. -->",
-             f'<mujoco model="{name}">',
-             '  <compiler angle="radian" meshdir="meshes"/>',
-             "  <!-- Collision: convex pieces, condim 4 (torsional friction for grasps), stiff contacts",
-             "       (solref timeconst 5 ms = 2.5 steps of 2 ms) so that parts stacked on one another sink < 1 mm. -->",
-             "  <default>", f'    <default class="{name}">', '      <default class="visual">',
-             '        <geom type="mesh" group="2" contype="0" conaffinity="0" density="0"/>',
-             "      </default>", '      <default class="collision">',
-             '        <geom type="mesh" group="3" condim="4" friction="1 0.01 0.001" solref="0.005 1" density="0"/>',
-             "      </default>", "    </default>", "  </default>", "  <asset>"]
+    lines = [
+        "<!-- Generated by twin.scene.partgen: do not edit; regenerate with python -m twin.scene.partgen. -->",
+        f'<mujoco model="{name}">',
+        '  <compiler angle="radian" meshdir="meshes"/>',
+        "  <!-- Collision: convex pieces, condim 4 (torsional friction for grasps), stiff contacts",
+        "       (solref timeconst 5 ms = 2.5 steps of 2 ms) so that parts stacked on one another sink < 1 mm. -->",
+        "  <default>",
+        f'    <default class="{name}">',
+        '      <default class="visual">',
+        '        <geom type="mesh" group="2" contype="0" conaffinity="0" density="0"/>',
+        "      </default>",
+        '      <default class="collision">',
+        '        <geom type="mesh" group="3" condim="4" friction="1 0.01 0.001" solref="0.005 1" density="0"/>',
+        "      </default>",
+        "    </default>",
+        "  </default>",
+        "  <asset>",
+    ]
     for mat in materials:
         m = MATERIALS[mat]
-        lines.append(f'    <material name="{name}_{mat}" rgba="{_vec(m.rgba, 3)}" '
-                     f'specular="{_num(m.specular, 3)}" shininess="{_num(m.shininess, 3)}" '
-                     f'reflectance="{_num(m.reflectance, 3)}"/>')
+        lines.append(
+            f'    <material name="{name}_{mat}" rgba="{_vec(m.rgba, 3)}" '
+            f'specular="{_num(m.specular, 3)}" shininess="{_num(m.shininess, 3)}" '
+            f'reflectance="{_num(m.reflectance, 3)}"/>'
+        )
     meshes = [f"{name}_visual_{mat}" for mat in materials]
     meshes += [f"{name}_collision_{k}" for k in range(n_collision)]
     lines += [f'    <mesh name="{m}" file="{m}.stl"/>' for m in meshes]
-    lines += ["  </asset>", "  <worldbody>", f'    <body name="{name}" childclass="{name}">',
-              f'      <inertial pos="{_vec(com)}" mass="{_num(mass)}" '
-              f'fullinertia="{" ".join(f"{_sig(v):.8g}" for v in full)}"/>']
-    lines += [f'      <geom name="{name}_visual_{mat}" class="visual" mesh="{name}_visual_{mat}" '
-              f'material="{name}_{mat}"/>' for mat in materials]
-    lines += [f'      <geom name="{name}_collision_{k}" class="collision" '
-              f'mesh="{name}_collision_{k}"/>' for k in range(n_collision)]
-    lines += [f'      <site name="grasp" type="sphere" size="0.004" group="4" rgba="0.1 0.9 0.2 0.6" '
-              f'pos="{_vec(grasp_pos)}" quat="{_vec(grasp_quat)}"/>',
-              "    </body>", "  </worldbody>", "</mujoco>", ""]
+    lines += [
+        "  </asset>",
+        "  <worldbody>",
+        f'    <body name="{name}" childclass="{name}">',
+        f'      <inertial pos="{_vec(com)}" mass="{_num(mass)}" '
+        f'fullinertia="{" ".join(f"{_sig(v):.8g}" for v in full)}"/>',
+    ]
+    lines += [
+        f'      <geom name="{name}_visual_{mat}" class="visual" mesh="{name}_visual_{mat}" material="{name}_{mat}"/>'
+        for mat in materials
+    ]
+    lines += [
+        f'      <geom name="{name}_collision_{k}" class="collision" mesh="{name}_collision_{k}"/>'
+        for k in range(n_collision)
+    ]
+    lines += [
+        f'      <site name="grasp" type="sphere" size="0.004" group="4" rgba="0.1 0.9 0.2 0.6" '
+        f'pos="{_vec(grasp_pos)}" quat="{_vec(grasp_quat)}"/>',
+        "    </body>",
+        "  </worldbody>",
+        "</mujoco>",
+        "",
+    ]
     return "\n".join(lines)
 
 
@@ -520,8 +590,7 @@ def export_part(name: str, geom: PartGeometry, out: Path) -> dict:
         return np.round((v - centre) * MM, 6) + 0.0
 
     meshes = {mat: trimesh.Trimesh(to_part(v), f, process=False) for mat, (v, f) in visual.items()}
-    hulls = [trimesh.Trimesh(to_part(v), f, process=False)
-             for v, f in (_arrays(c.hull()) for c in geom.collision)]
+    hulls = [trimesh.Trimesh(to_part(v), f, process=False) for v, f in (_arrays(c.hull()) for c in geom.collision)]
     for k, h in enumerate(hulls):
         _require(len(h.vertices) < 200, f"{name} collision piece {k} has {len(h.vertices)} vertices")
     for mat, mesh in meshes.items():
@@ -534,8 +603,7 @@ def export_part(name: str, geom: PartGeometry, out: Path) -> dict:
         props.append((mesh.mass, np.asarray(mesh.center_mass), np.asarray(mesh.moment_inertia)))
     mass = sum(m for m, _, _ in props)
     com = sum(m * c for m, c, _ in props) / mass
-    inertia = sum(i + m * (np.dot(c - com, c - com) * np.eye(3) - np.outer(c - com, c - com))
-                  for m, c, i in props)
+    inertia = sum(i + m * (np.dot(c - com, c - com) * np.eye(3) - np.outer(c - com, c - com)) for m, c, i in props)
     inertia = np.where(np.abs(inertia) < 1e-9 * np.trace(inertia), 0.0, inertia)  # fp noise
 
     verts = np.vstack([m.vertices for m in meshes.values()])
@@ -554,8 +622,7 @@ def export_part(name: str, geom: PartGeometry, out: Path) -> dict:
         _write(out / "meshes" / f"{name}_visual_{mat}.stl", stl_bytes(mesh))
     for k, h in enumerate(hulls):
         _write(out / "meshes" / f"{name}_collision_{k}.stl", stl_bytes(h))
-    _write(out / f"{name}.xml", _mjcf(name, materials, len(hulls), mass, com, inertia,
-                                      grasp_pos, grasp_quat).encode())
+    _write(out / f"{name}.xml", _mjcf(name, materials, len(hulls), mass, com, inertia, grasp_pos, grasp_quat).encode())
     entry = {
         "bounding_radius": float(np.linalg.norm(verts, axis=1).max()),
         "collision_pieces": len(hulls),
@@ -590,10 +657,8 @@ def generate(out: Path = DEFAULT_OUT) -> dict:
     """Build all parts of PART_CLASSES into ``out``; remove stale part meshes; return manifest."""
     out = Path(out)
     manifest = {name: export_part(name, BUILDERS[name](), out) for name in PART_CLASSES}
-    written = {f"{n}_visual_{m.split(n + '_', 1)[1]}.stl" for n, e in manifest.items()
-               for m in e["materials"]}
-    written |= {f"{n}_collision_{k}.stl" for n, e in manifest.items()
-                for k in range(e["collision_pieces"])}
+    written = {f"{n}_visual_{m.split(n + '_', 1)[1]}.stl" for n, e in manifest.items() for m in e["materials"]}
+    written |= {f"{n}_collision_{k}.stl" for n, e in manifest.items() for k in range(e["collision_pieces"])}
     for stale in sorted((out / "meshes").glob("*.stl")):
         if stale.name not in written and stale.name.startswith(PART_CLASSES):
             stale.unlink()
@@ -609,8 +674,10 @@ def main(argv: list[str] | None = None) -> None:
     manifest = generate(args.out)
     for name, e in manifest.items():
         size = "x".join(f"{s * 1000:.0f}" for s in e["size"])
-        print(f"{name:16s} {e['mass']:.3f} kg  {size} mm  {e['collision_pieces']} pieces  "
-              f"{e['triangles']} tris  grasp {e['grasp_width'] * 1000:.0f} mm")
+        print(
+            f"{name:16s} {e['mass']:.3f} kg  {size} mm  {e['collision_pieces']} pieces  "
+            f"{e['triangles']} tris  grasp {e['grasp_width'] * 1000:.0f} mm"
+        )
 
 
 if __name__ == "__main__":

@@ -71,7 +71,12 @@ def random_drop_poses(infos: Sequence[PartInfo], area: WorkArea, rng: np.random.
     for info in infos:
         r = info.bounding_radius
         margin = min(0.5 * max(info.size), 0.5 * (area.x_max - area.x_min), 0.5 * (area.y_max - area.y_min)) * 0.9
-        xy = np.array([rng.uniform(area.x_min + margin, area.x_max - margin), rng.uniform(area.y_min + margin, area.y_max - margin)])
+        xy = np.array(
+            [
+                rng.uniform(area.x_min + margin, area.x_max - margin),
+                rng.uniform(area.y_min + margin, area.y_max - margin),
+            ]
+        )
         z = area.top + r + SPAWN_CLEARANCE
         for centre, r_other in placed:
             reach = r + r_other + SPAWN_CLEARANCE

@@ -63,7 +63,7 @@ def write_snapshot(
             "bbox_xyxy": box,
             "visible_pixels": pixels,
         }
-        for i, (cls, T, (box, pixels)) in enumerate(zip(part_classes, part_poses, boxes))
+        for i, (cls, T, (box, pixels)) in enumerate(zip(part_classes, part_poses, boxes, strict=True))
     ]
     names = ["rgb.png", "depth.png", "segmentation.png", "camera.json", "parts.json"]
     with StagedFolder(out_dir) as staged:

@@ -131,7 +131,9 @@ class SimCamera(Camera):
         if self.depth_noise is not None:
             depth = self.depth_noise.apply(depth, rng if rng is not None else np.random.default_rng(0))
         seg = self._render_segmentation() if self.segmentation else None
-        return Frame(rgb=rgb, depth=depth, intrinsics=self._intrinsics, timestamp=float(self.cell.data.time), segmentation=seg)
+        return Frame(
+            rgb=rgb, depth=depth, intrinsics=self._intrinsics, timestamp=float(self.cell.data.time), segmentation=seg
+        )
 
     def close(self) -> None:
         if self._con is not None:
@@ -145,7 +147,13 @@ class SimCamera(Camera):
     def _update(self, option: mujoco.MjvOption | None = None) -> None:
         self._gl.make_current()
         mujoco.mjv_updateScene(
-            self.cell.model, self.cell.data, option or self._option, None, self._mjcam, mujoco.mjtCatBit.mjCAT_ALL, self._scene
+            self.cell.model,
+            self.cell.data,
+            option or self._option,
+            None,
+            self._mjcam,
+            mujoco.mjtCatBit.mjCAT_ALL,
+            self._scene,
         )
 
     def _metric_depth(self, zbuf: np.ndarray) -> np.ndarray:

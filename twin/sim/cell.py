@@ -72,14 +72,18 @@ class SimCell:
         self.arm_qpos_adr = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
         self.arm_dof_adr = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
         self.arm_actuator_ids = np.array([m.actuator(a).id for a in ARM_ACTUATORS])
-        self.grip_actuator_id = m.actuator(GRIP_ACTUATOR).id if _has(m, mujoco.mjtObj.mjOBJ_ACTUATOR, GRIP_ACTUATOR) else -1
+        self.grip_actuator_id = (
+            m.actuator(GRIP_ACTUATOR).id if _has(m, mujoco.mjtObj.mjOBJ_ACTUATOR, GRIP_ACTUATOR) else -1
+        )
         self.tcp_site_id = m.site(TCP_SITE).id if _has(m, mujoco.mjtObj.mjOBJ_SITE, TCP_SITE) else -1
         self.parts: list[PartInstance] = []
         for index, cls in enumerate(cell.part_classes):
             body = m.body(part_prefix(index) + cls)
             joint = m.joint(part_prefix(index) + "free")
             geoms = tuple(int(g) for g in np.flatnonzero(m.geom_bodyid == body.id))
-            self.parts.append(PartInstance(index, cls, body.id, int(m.jnt_qposadr[joint.id]), int(m.jnt_dofadr[joint.id]), geoms))
+            self.parts.append(
+                PartInstance(index, cls, body.id, int(m.jnt_qposadr[joint.id]), int(m.jnt_dofadr[joint.id]), geoms)
+            )
         self.part_geom_owner = np.full(m.ngeom, -1, dtype=np.int32)
         for p in self.parts:
             self.part_geom_owner[list(p.geom_ids)] = p.index
@@ -115,14 +119,16 @@ class SimCell:
             check_fits(infos, WorkArea.from_model(compile_cell([]).model))
         sim = cls(compile_cell(part_classes))
         random_poses = random_drop_poses(infos, WorkArea.from_model(sim.model), np.random.default_rng(seed))
-        for part, drop in zip(sim.parts, random_poses):
+        for part, drop in zip(sim.parts, random_poses, strict=True):
             given = None if poses is None else poses[part.index]
             sim.set_part_pose(part.index, drop if given is None else np.asarray(given, dtype=float))
         mujoco.mj_forward(sim.model, sim.data)
         if settle:
             report = sim.settle()
             if not report.at_rest:
-                raise SceneError(f"parts did not come to rest within {report.time:.1f} s (max speed {report.max_speed:.3f} m/s)")
+                raise SceneError(
+                    f"parts did not come to rest within {report.time:.1f} s (max speed {report.max_speed:.3f} m/s)"
+                )
         return sim
 
     # ---- state --------------------------------------------------------------------------------
@@ -214,7 +220,9 @@ class SimCell:
         while self.data.time - t0 < max_time:
             self.step(chunk)
             speeds = self.part_speeds()
-            still = speeds.size == 0 or (speeds[:, 0].max() < REST_LINEAR_SPEED and speeds[:, 1].max() < REST_ANGULAR_SPEED)
+            still = speeds.size == 0 or (
+                speeds[:, 0].max() < REST_LINEAR_SPEED and speeds[:, 1].max() < REST_ANGULAR_SPEED
+            )
             quiet = quiet + 1 if still else 0
             if quiet >= 2 and self.data.time - t0 >= min_time:
                 break

@@ -62,7 +62,9 @@ def _vertical_path(ik: ArmIK, T_start: np.ndarray, dz: float, q_seed: np.ndarray
         T[2, 3] += dz * k / n
         result = ik.solve(T, q)
         if not result.converged:
-            raise SceneError(f"IK did not reach the waypoint at z={T[2, 3]:.3f} m (error {result.position_error * 1000:.2f} mm)")
+            raise SceneError(
+                f"IK did not reach the waypoint at z={T[2, 3]:.3f} m (error {result.position_error * 1000:.2f} mm)"
+            )
         q = result.q
         qs.append(q)
     return qs
