@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
@@ -79,6 +80,11 @@ def cmd_scene(args: argparse.Namespace) -> dict:
     }
 
 
+#: Modules that add subcommands: each has ``register(subparsers)`` that adds its parsers and sets
+#: ``func`` (called with the parsed args; returns a JSON-ready summary dict) as a default.
+COMMAND_MODULES: tuple[str, ...] = ()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="twin", description="Digital twin of a vision-guided robotic sorting cell.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -105,6 +111,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--viewer", action="store_true", help="also stream to a live rerun viewer")
     p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
     p.set_defaults(func=cmd_scene)
+    for module in COMMAND_MODULES:
+        importlib.import_module(module).register(sub)
     return parser
 
 

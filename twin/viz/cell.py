@@ -1,4 +1,4 @@
-"""Rerun logging of the cell: the one module that knows rerun.
+"""Rerun logging of the cell and its camera frames.
 
 Entity layout (base frame = rerun world, z up):
 - ``cell/<body>``: one Transform3D per body (logged over ``sim_time``), and below it the body's
