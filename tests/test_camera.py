@@ -77,3 +77,16 @@ def test_depth_noise_makes_holes_at_edges_and_is_seeded() -> None:
     interior = a[45:55, 45:55]
     assert (interior > 0).mean() > 0.95
     assert np.all(noise.apply(np.full((4, 4), 0.1, np.float32), np.random.default_rng(0)) == 0.0)  # below min range
+
+
+def test_a_dropped_camera_does_not_break_the_next_one() -> None:
+    """Freeing a camera's GL objects must not touch another camera's context."""
+    first = SimCamera(SimCell(compile_cell(["valve", "elbow"])))
+    first.capture()
+    del first
+    sim = SimCell(compile_cell([]))
+    cam = SimCamera(sim)
+    frame = cam.capture()
+    assert frame.segmentation.max() == 0  # no parts in this cell
+    assert (cam.render_geom_ids() == sim.model.geom("table_top").id).mean() > 0.5
+    cam.close()

@@ -136,11 +136,20 @@ class SimCamera(Camera):
         )
 
     def close(self) -> None:
-        if self._con is not None:
+        """Free the GL resources (idempotent). Runs on garbage collection too: an MjrContext freed
+        later would release its GL objects in whatever context is current then - another camera's."""
+        con = getattr(self, "_con", None)
+        if con is not None:
             self._gl.make_current()
-            self._con.free()
+            con.free()
             self._con = None
             self._gl.free()
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - at interpreter exit EGL may already be torn down
+            pass
 
     # ---- internals ----------------------------------------------------------------------------
 
