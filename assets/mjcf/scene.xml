@@ -7,8 +7,8 @@
   1. Camera: the D435 colour stream at 640 x 480 (fx 612, fy 611, cx 314, cy 238, no distortion),
      0.80 m above the table over the middle of the work area, tilted 7 degrees about the x axis so the
      arm approaches from the image bottom. MuJoCo's principal offset is measured from the image
-     centre with the sign flipped
-     (checked by render tests): (320 - 314, 240 - 238) px.
+     centre with the sign flipped,
+     in GL pixel-edge coordinates (checked by render tests): (320 - 314 - 0.5, 240 - 238 - 0.5) px.
   2. Rendering: no shadows and no multisampling (10x cost on a software rasteriser, and clean
      segmentation ids need offsamples 0); headlight plus two directional lights; the offscreen
      buffer is the camera's 640 x 480 (a larger one costs every pass a larger clear).
@@ -86,7 +86,7 @@
       <geom class="cell_visual" type="box" size="0.0125 0.045 0.0125" pos="0.52 0.10 0.815" material="camera_body"/>
       <geom class="cell_visual" type="cylinder" size="0.006 0.001" pos="0.52 0.10 0.8015" material="camera_glass"/>
       <camera name="d435_color" mode="fixed" pos="0.52 0.10 0.80" xyaxes="0 -0.99237 0.12380 1 0 0"
-              resolution="640 480" sensorsize="0.00384 0.00288" focalpixel="612 611" principalpixel="6 2"/>
+              resolution="640 480" sensorsize="0.00384 0.00288" focalpixel="612 611" principalpixel="5.5 1.5"/>
     </body>
 
     <!-- Six sorting bins, one per part class: 16 x 16 cm inside, 8 cm deep. -->

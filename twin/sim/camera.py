@@ -35,8 +35,10 @@ def camera_intrinsics(model: mujoco.MjModel, camera: int | str = CAMERA_NAME) ->
     if sensor[0] > 0 and sensor[1] > 0:
         fx_len, fy_len, px_len, py_len = model.cam_intrinsic[cam.id]
         fx, fy = fx_len / sensor[0] * width, fy_len / sensor[1] * height
-        # MuJoCo's principal offset points from the principal point to the image centre.
-        cx, cy = width / 2 - px_len / sensor[0] * width, height / 2 - py_len / sensor[1] * height
+        # MuJoCo's principal offset points from the principal point to the image centre, in GL
+        # window coordinates (pixel edges at integers); OpenCV puts pixel centres at integers.
+        cx = width / 2 - px_len / sensor[0] * width - 0.5
+        cy = height / 2 - py_len / sensor[1] * height - 0.5
     else:
         fx = fy = (height / 2) / np.tan(np.deg2rad(model.cam_fovy[cam.id]) / 2)
         cx, cy = width / 2, height / 2
