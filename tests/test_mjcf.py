@@ -10,7 +10,7 @@ from twin.assets import mjcf_dir
 from twin.scene.catalog import PART_CLASSES
 from twin.scene.compose import compile_cell
 
-MJCF_FILES = ["ur5e.xml", "gripper.xml", "scene.xml"] + [f"parts/{c}.xml" for c in PART_CLASSES]
+MJCF_FILES = ["ur5e.xml", "gripper.xml", "scene.xml", "calib_board.xml"] + [f"parts/{c}.xml" for c in PART_CLASSES]
 
 
 def _random_commands(model: mujoco.MjModel, seconds: float, seed: int) -> mujoco.MjData:
