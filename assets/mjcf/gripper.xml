@@ -10,7 +10,9 @@
      saturates at the actuator's forcerange (default 60 N, changeable at run time).
   3. Grip: four 9 x 9 mm rubber pads per finger, condim 4 (torsional friction), friction 1.0; the
      scene uses elliptic friction cones with impratio 10, which cut slip by an order of magnitude.
-  4. Marker: an 80 mm plate on a bracket at the flange, offset 75 mm from the tool axis, carries the
+  4. Payload: the gripper's weight is compensated (gravcomp) like a payload configured in the
+     arm's controller, so that the arm servos do not sag under it; a grasped part is not.
+  5. Marker: an 80 mm plate on a bracket at the flange, offset 75 mm from the tool axis, carries the
      ArUco DICT_4X4_50 id 0 marker (60 mm black square) facing back along -z, i.e. up towards a fixed
      overhead camera when the tool points down. The `marker` site is the marker centre in the ArUco
      convention (x right, y up, z out of the face); `marker_length` holds its side length in metres.
@@ -52,7 +54,7 @@
   </asset>
 
   <worldbody>
-    <body name="gripper" childclass="gripper">
+    <body name="gripper" childclass="gripper" gravcomp="1">
       <inertial mass="0.85" pos="0 0 0.045" diaginertia="0.0012 0.0010 0.0006"/>
       <geom class="gripper_visual" type="cylinder" size="0.04 0.006" pos="0 0 0.006" material="aluminium"/>
       <geom class="gripper_visual" size="0.03 0.05 0.03" pos="0 0 0.042" material="anodised"/>
@@ -61,12 +63,12 @@
       <!-- marker bracket and plate -->
       <geom class="gripper_visual" size="0.02 0.012 0.003" pos="0.045 0 0.009" material="aluminium"/>
       <geom class="gripper_visual" size="0.041 0.041 0.002" pos="0.085 0 0.009" material="plate_white"/>
-      <geom class="gripper_visual" type="mesh" mesh="marker_tile" material="aruco" pos="0.085 0 0.0059"/>
+      <geom name="marker_tile" class="gripper_visual" type="mesh" mesh="marker_tile" material="aruco" pos="0.085 0 0.0059"/>
       <geom class="gripper_collision" size="0.041 0.041 0.003" pos="0.085 0 0.009"/>
       <site name="marker" pos="0.085 0 0.0059" quat="0 1 0 0" size="0.003" group="4"/>
       <site name="tcp" pos="0 0 0.142" size="0.004" rgba="1 0 0 1" group="4"/>
 
-      <body name="left_finger" pos="0 0.045 0.072">
+      <body name="left_finger" pos="0 0.045 0.072" gravcomp="1">
         <inertial mass="0.08" pos="0 0.006 0.04" diaginertia="5e-5 5e-5 1e-5"/>
         <joint name="left_finger_joint"/>
         <geom class="gripper_visual" size="0.012 0.0045 0.04" pos="0 0.0075 0.04" material="aluminium"/>
@@ -77,7 +79,7 @@
         <geom class="pad" pos="-0.005 0.0015 0.075"/>
         <geom class="gripper_visual" size="0.0095 0.0015 0.0095" pos="0 0.0015 0.07" material="rubber"/>
       </body>
-      <body name="right_finger" pos="0 -0.045 0.072" quat="0 0 0 1">
+      <body name="right_finger" pos="0 -0.045 0.072" quat="0 0 0 1" gravcomp="1">
         <inertial mass="0.08" pos="0 0.006 0.04" diaginertia="5e-5 5e-5 1e-5"/>
         <joint name="right_finger_joint"/>
         <geom class="gripper_visual" size="0.012 0.0045 0.04" pos="0 0.0075 0.04" material="aluminium"/>

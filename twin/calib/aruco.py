@@ -35,6 +35,66 @@ def marker_object_points(length: float) -> np.ndarray:
     return np.array([[-h, h, 0.0], [h, h, 0.0], [h, -h, 0.0], [-h, -h, 0.0]])
 
 
+def refine_corners_by_edges(gray: np.ndarray, corners: np.ndarray, reach: float = 3.0) -> np.ndarray:
+    """Corners (4, 2) [px] re-estimated as intersections of lines fitted to the marker's four edges.
+
+    OpenCV's corner refinements are biased on a convex black square: SUBPIX pulls corners about
+    0.2 px into the dark region (measured on rendered markers), CONTOUR nearly 0.9 px. Edges are
+    located instead where the intensity profile across each side crosses the midpoint between its
+    dark and light levels, which a symmetric blur leaves in place; each side's edge points get a
+    total-least-squares line, and adjacent lines intersect at the corners.
+
+    Args:
+        gray: Grey image, any numeric dtype.
+        corners: Initial corners (4, 2), ArUco order.
+        reach: Half-length [px] of the profile sampled across each edge.
+    """
+    img = gray.astype(np.float32)
+    c = np.asarray(corners, dtype=np.float64).reshape(4, 2)
+    centre = c.mean(axis=0)
+    lines = []
+    for k in range(4):
+        a, b = c[k], c[(k + 1) % 4]
+        length = np.linalg.norm(b - a)
+        d = (b - a) / length
+        n = np.array([d[1], -d[0]])
+        if np.dot(n, (a + b) / 2 - centre) < 0:
+            n = -n  # outward normal: dark inside, light outside
+        ts = np.linspace(0.15, 0.85, max(8, int(length * 0.7)))
+        ss = np.arange(-reach, reach + 1e-9, 0.25)
+        base = a[None, :] + ts[:, None] * (b - a)[None, :]
+        pts = base[:, None, :] + ss[None, :, None] * n[None, None, :]
+        prof = cv2.remap(img, pts[..., 0].astype(np.float32), pts[..., 1].astype(np.float32), cv2.INTER_LINEAR)
+        edge_points = []
+        for row, p0 in zip(prof, base, strict=True):
+            lo, hi = row[: len(row) // 4].mean(), row[-len(row) // 4 :].mean()
+            if hi - lo < 30:  # no clear dark-to-light edge here (occluded or blurred)
+                continue
+            above = np.nonzero(row >= (lo + hi) / 2)[0]
+            if above.size == 0 or above[0] == 0:
+                continue
+            i = above[0]
+            frac = ((lo + hi) / 2 - row[i - 1]) / (row[i] - row[i - 1])
+            edge_points.append(p0 + (ss[i - 1] + frac * (ss[i] - ss[i - 1])) * n)
+        if len(edge_points) < 4:
+            return c  # not enough edge evidence: keep the initial corners
+        e = np.array(edge_points)
+        mu = e.mean(axis=0)
+        _, _, vt = np.linalg.svd(e - mu)
+        lines.append((mu, vt[0]))
+    out = np.empty((4, 2))
+    for k in range(4):
+        (p1, d1), (p2, d2) = lines[(k - 1) % 4], lines[k]
+        A = np.c_[d1, -d2]
+        if abs(np.linalg.det(A)) < 1e-6:
+            return c
+        t = np.linalg.solve(A, p2 - p1)
+        out[k] = p1 + t[0] * d1
+    if np.max(np.linalg.norm(out - c, axis=1)) > reach:
+        return c  # the fit wandered off: distrust it
+    return out
+
+
 class MarkerDetector:
     """Finds one ArUco marker and estimates its pose.
 
@@ -45,7 +105,9 @@ class MarkerDetector:
         dist: Distortion coefficients (None = undistorted images).
     """
 
-    def __init__(self, K: npt.ArrayLike, marker_length: float, dictionary: str = "DICT_4X4_50", dist: npt.ArrayLike | None = None):
+    def __init__(
+        self, K: npt.ArrayLike, marker_length: float, dictionary: str = "DICT_4X4_50", dist: npt.ArrayLike | None = None
+    ):
         if not hasattr(cv2.aruco, dictionary):
             choices = ", ".join(n for n in dir(cv2.aruco) if n.startswith("DICT_"))
             raise ConfigError(f"unknown ArUco dictionary {dictionary!r}; valid: {choices}")
@@ -56,15 +118,17 @@ class MarkerDetector:
         self.marker_length = float(marker_length)
         params = cv2.aruco.DetectorParameters()
         params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), params)
+        self._detector = cv2.aruco.ArucoDetector(
+            cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, dictionary)), params
+        )
 
     def detect_corners(self, rgb: np.ndarray) -> dict[int, np.ndarray]:
-        """All markers in an RGB image: id -> (4, 2) subpixel corners."""
+        """All markers in an RGB image: id -> (4, 2) subpixel corners (edge-line refined)."""
         gray = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY) if rgb.ndim == 3 else rgb
         corners, ids, _ = self._detector.detectMarkers(gray)
         if ids is None:
             return {}
-        return {int(i): c.reshape(4, 2).astype(np.float64) for i, c in zip(ids.ravel(), corners, strict=True)}
+        return {int(i): refine_corners_by_edges(gray, c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners, strict=True)}
 
     def estimate_pose(self, marker_id: int, corners: npt.ArrayLike) -> MarkerObservation:
         """Marker pose from its four pixel corners (SOLVEPNP_IPPE_SQUARE)."""

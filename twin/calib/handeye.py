@@ -90,7 +90,10 @@ def check_motion(T_base_flange: Sequence[np.ndarray]) -> None:
             dt = np.linalg.norm(T_base_flange[i][:3, 3] - T_base_flange[j][:3, 3])
             dr = rotation_angle(T_base_flange[i][:3, :3].T @ T_base_flange[j][:3, :3])
             if dt < DUPLICATE_TRANSLATION and dr < DUPLICATE_ROTATION:
-                raise CalibrationError(f"robot poses {i} and {j} repeat each other ({dt * 1000:.2f} mm, {np.degrees(dr):.2f} deg apart); give distinct poses")
+                raise CalibrationError(
+                    f"robot poses {i} and {j} repeat each other ({dt * 1000:.2f} mm, {np.degrees(dr):.2f} deg apart); "
+                    "give distinct poses"
+                )
     axes, angles = [], []
     for i in range(1, n):
         R = T_base_flange[0][:3, :3].T @ T_base_flange[i][:3, :3]
@@ -101,12 +104,15 @@ def check_motion(T_base_flange: Sequence[np.ndarray]) -> None:
             axes.append(rvec / angle)
     if max(angles) < MIN_ROTATION:
         raise CalibrationError(
-            f"the robot poses differ by at most {np.degrees(max(angles)):.2f} deg of rotation: pure translations leave the "
-            f"hand-eye rotation undetermined; rotate the flange by >= {np.degrees(MIN_ROTATION):.0f} deg about two different axes"
+            f"the robot poses differ by at most {np.degrees(max(angles)):.2f} deg of rotation: pure translations leave "
+            f"the hand-eye rotation undetermined; rotate the flange by >= {np.degrees(MIN_ROTATION):.0f} deg about two "
+            "different axes"
         )
     spread = np.linalg.svd(np.array(axes), compute_uv=False)
     if len(axes) < 2 or spread[1] / spread[0] < MIN_AXIS_SPREAD:
-        raise CalibrationError("all robot rotations are about one axis: rotate the flange about at least two different axes")
+        raise CalibrationError(
+            "all robot rotations are about one axis: rotate the flange about at least two different axes"
+        )
 
 
 def _residuals(T_base_flange, T_camera_marker, T_base_camera, T_flange_marker) -> tuple[np.ndarray, np.ndarray]:
@@ -140,17 +146,25 @@ def solve_eye_to_hand(
     Tfb = [invert(T) for T in Tbf]
     if method in HAND_EYE_METHODS:
         R, t = cv2.calibrateHandEye(
-            [T[:3, :3] for T in Tfb], [T[:3, 3:4] for T in Tfb], [T[:3, :3] for T in Tcm], [T[:3, 3:4] for T in Tcm],
+            [T[:3, :3] for T in Tfb],
+            [T[:3, 3:4] for T in Tfb],
+            [T[:3, :3] for T in Tcm],
+            [T[:3, 3:4] for T in Tcm],
             method=getattr(cv2, f"CALIB_HAND_EYE_{method}"),
         )
         T_base_camera = make_transform(R, t.ravel())
         # The marker offset follows from each sample; average them.
         offsets = [Tfb_i @ T_base_camera @ Tcm_i for Tfb_i, Tcm_i in zip(Tfb, Tcm, strict=True)]
-        T_flange_marker = make_transform(mean_rotation([T[:3, :3] for T in offsets]), np.mean([T[:3, 3] for T in offsets], axis=0))
+        T_flange_marker = make_transform(
+            mean_rotation([T[:3, :3] for T in offsets]), np.mean([T[:3, 3] for T in offsets], axis=0)
+        )
     else:
         Tmc = [invert(T) for T in Tcm]
         R_cb, t_cb, R_mf, t_mf = cv2.calibrateRobotWorldHandEye(
-            [T[:3, :3] for T in Tmc], [T[:3, 3:4] for T in Tmc], [T[:3, :3] for T in Tfb], [T[:3, 3:4] for T in Tfb],
+            [T[:3, :3] for T in Tmc],
+            [T[:3, 3:4] for T in Tmc],
+            [T[:3, :3] for T in Tfb],
+            [T[:3, 3:4] for T in Tfb],
             method=getattr(cv2, f"CALIB_ROBOT_WORLD_HAND_EYE_{method}"),
         )
         T_base_camera = invert(make_transform(R_cb, t_cb.ravel()))
@@ -163,4 +177,6 @@ def solve_eye_to_hand(
 
 def pose_error(T_estimate: np.ndarray, T_truth: np.ndarray) -> tuple[float, float]:
     """(translation error [m], rotation error [rad]) between two poses."""
-    return float(np.linalg.norm(T_estimate[:3, 3] - T_truth[:3, 3])), rotation_angle(T_estimate[:3, :3].T @ T_truth[:3, :3])
+    return float(np.linalg.norm(T_estimate[:3, 3] - T_truth[:3, 3])), rotation_angle(
+        T_estimate[:3, :3].T @ T_truth[:3, :3]
+    )

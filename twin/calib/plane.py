@@ -117,7 +117,9 @@ def fit_plane(pixels: npt.ArrayLike, plane: npt.ArrayLike, model: str = "affine"
     return PlaneFit(model, H, residuals)
 
 
-def detect_circle_grid(rgb: np.ndarray, rows: int = 3, cols: int = 3, min_area: float = 60.0, max_area: float = 5000.0) -> np.ndarray:
+def detect_circle_grid(
+    rgb: np.ndarray, rows: int = 3, cols: int = 3, min_area: float = 60.0, max_area: float = 5000.0
+) -> np.ndarray:
     """Centres (rows*cols, 2) [px] of a symmetric grid of dark circles on a light board.
 
     Uses cv2.findCirclesGrid (blob centres from image moments, i.e. subpixel). ``min_area`` and
@@ -138,5 +140,7 @@ def detect_circle_grid(rgb: np.ndarray, rows: int = 3, cols: int = 3, min_area: 
     )
     if not ok:
         found = len(blob.detect(gray))
-        raise CalibrationError(f"the {rows}x{cols} circle board was not found: {found} circles detected, {rows * cols} needed")
+        raise CalibrationError(
+            f"the {rows}x{cols} circle board was not found: {found} circles detected, {rows * cols} needed"
+        )
     return centres.reshape(-1, 2).astype(np.float64)

@@ -18,8 +18,9 @@ from twin.geometry import invert, make_transform, quat_to_mat, rotation_about_z,
 from twin.scene.catalog import part_info
 from twin.sim.cell import SimCell
 
-#: Arm configuration [rad] with the tool pointing down above the work area (elbow up).
-READY_QPOS = np.array([np.pi, -1.2, 1.5, -1.9, -np.pi / 2, 0.0])
+#: Arm configuration [rad] with the tool pointing down above the work area (elbow up); the shoulder
+#: pan of -pi (not +pi) is the short way round from the home pose (-pi/2).
+READY_QPOS = np.array([-np.pi, -1.2, 1.5, -1.9, -np.pi / 2, 0.0])
 #: Gripper command when fully closed [m of total finger travel].
 GRIP_CLOSED = 0.09
 #: Time [s] for the arm servos (time constant kv/kp = 0.2 s) to close in on a target.
