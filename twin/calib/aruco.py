@@ -128,7 +128,9 @@ class MarkerDetector:
         corners, ids, _ = self._detector.detectMarkers(gray)
         if ids is None:
             return {}
-        return {int(i): refine_corners_by_edges(gray, c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners, strict=True)}
+        return {
+            int(i): refine_corners_by_edges(gray, c.reshape(4, 2)) for i, c in zip(ids.ravel(), corners, strict=True)
+        }
 
     def estimate_pose(self, marker_id: int, corners: npt.ArrayLike) -> MarkerObservation:
         """Marker pose from its four pixel corners (SOLVEPNP_IPPE_SQUARE)."""

@@ -163,7 +163,14 @@ class NinePointData:
     touched: np.ndarray
 
 
-def nine_point(rgb: np.ndarray, touch, model: str = "homography") -> tuple[PlaneFit, NinePointData]:
+def nine_point(
+    rgb: np.ndarray,
+    touch,
+    model: str = "homography",
+    *,
+    noise: CalibrationNoise = CalibrationNoise(),
+    rng: np.random.Generator | None = None,
+) -> tuple[PlaneFit, NinePointData]:
     """Detect the board, get the touched base-frame point of each circle, and fit.
 
     Args:
@@ -172,9 +179,12 @@ def nine_point(rgb: np.ndarray, touch, model: str = "homography") -> tuple[Plane
             detected circle (an operator jogging the robot; in simulation, the true centres plus
             robot error).
         model: Plane model (see twin.calib.plane).
+        noise: ``corner_px`` is added to the detected centres before the fit.
     """
-    pixels = detect_circle_grid(rgb)
-    touched = np.asarray(touch(pixels), dtype=float)
-    if touched.shape != (len(pixels), 3):
-        raise CalibrationError(f"expected {len(pixels)} touched points (x, y, z), got shape {touched.shape}")
+    rng = rng or np.random.default_rng(0)
+    detected = detect_circle_grid(rgb)
+    touched = np.asarray(touch(detected), dtype=float)
+    if touched.shape != (len(detected), 3):
+        raise CalibrationError(f"expected {len(detected)} touched points (x, y, z), got shape {touched.shape}")
+    pixels = detected + rng.normal(0.0, noise.corner_px, detected.shape)
     return fit_plane(pixels, touched[:, :2], model), NinePointData(pixels, touched)

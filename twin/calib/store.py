@@ -132,3 +132,16 @@ def save_calibration(path: Path, record: CalibrationRecord, *, force: bool = Fal
                 f"{record.score * 1000:.3f} mm); keep it, write elsewhere, or pass --force"
             )
     write_json_atomic(path, record.to_json())
+
+
+def converter_from_file(path: Path, *, width: int, height: int, K: np.ndarray, cell: str):
+    """The pixel -> base converter a calibration file describes, after checking it fits this camera and cell."""
+    from twin.calib.convert import DepthConverter, PlaneConverter
+    from twin.calib.plane import PlaneFit
+
+    record = load_calibration(path)
+    check_matches(record, width=width, height=height, K=K, cell=cell, path=Path(path))
+    if record.kind == "handeye":
+        return DepthConverter(K, np.asarray(record.result["T_base_camera"], dtype=float))
+    fit = PlaneFit(record.method, np.asarray(record.result["H"], dtype=float), np.asarray(record.residuals["per_point_m"]))
+    return PlaneConverter(fit, float(record.result["plane_height"]))
