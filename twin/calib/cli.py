@@ -23,7 +23,7 @@ def _noise(args: argparse.Namespace):
 
 
 def cmd_handeye(args: argparse.Namespace) -> dict:
-    from twin.calib.handeye import ALL_METHODS, pose_error
+    from twin.calib.handeye import ALL_METHODS, REFINED, pose_error
     from twin.calib.planner import CalibrationPlanner
     from twin.calib.procedure import collect_handeye_samples, run_handeye
     from twin.calib.store import CalibrationRecord, save_calibration
@@ -34,8 +34,8 @@ def cmd_handeye(args: argparse.Namespace) -> dict:
     from twin.sim.cell import SimCell
 
     method = args.method.upper()
-    if method not in ALL_METHODS:
-        raise CalibrationError(f"unknown hand-eye method {args.method!r}; valid: {', '.join(ALL_METHODS)}")
+    if method not in ALL_METHODS + (REFINED,):
+        raise CalibrationError(f"unknown hand-eye method {args.method!r}; valid: {', '.join(ALL_METHODS + (REFINED,))}")
     sim = SimCell(compile_cell([]))
     with SimCamera(sim, segmentation=False) as cam, SimController(sim=sim) as controller:
         T_truth = cam.T_base_camera
@@ -159,7 +159,7 @@ def _common(p: argparse.ArgumentParser) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from twin.calib.handeye import ALL_METHODS
+    from twin.calib.handeye import ALL_METHODS, REFINED
     from twin.calib.plane import PLANE_MODELS
 
     p = sub.add_parser(
@@ -175,7 +175,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         f"solve with {', '.join(ALL_METHODS)}, and store the chosen method's camera pose.",
     )
     h.add_argument("--poses", type=int, default=12, help="number of robot poses (default 12, at least 3)")
-    h.add_argument("--method", default="TSAI", help=f"method to keep (default TSAI): {', '.join(ALL_METHODS)}")
+    h.add_argument(
+        "--method", default=REFINED, help=f"method to keep (default {REFINED}): {', '.join(ALL_METHODS + (REFINED,))}"
+    )
     h.add_argument("--rerun", type=Path, metavar="FILE", help="log marker poses and camera estimates to this .rrd file")
     _common(h)
     h.set_defaults(func=cmd_handeye)

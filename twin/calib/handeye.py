@@ -29,6 +29,8 @@ from twin.geometry import invert, make_transform, rotation_angle
 HAND_EYE_METHODS: tuple[str, ...] = ("TSAI", "PARK", "HORAUD", "ANDREFF", "DANIILIDIS")
 ROBOT_WORLD_METHODS: tuple[str, ...] = ("SHAH", "LI")
 ALL_METHODS: tuple[str, ...] = HAND_EYE_METHODS + ROBOT_WORLD_METHODS
+#: Joint reprojection refinement started from the best OpenCV solution (see refine_by_reprojection).
+REFINED = "REFINED"
 
 #: Two robot poses closer than this count as one (repeated) pose: [m] and [rad].
 DUPLICATE_TRANSLATION = 1e-3
@@ -49,6 +51,7 @@ class HandEyeResult:
         residual_translation: Per-sample distance [m] between T_base_camera @ T_camera_marker and
             T_base_flange @ T_flange_marker.
         residual_rotation: Per-sample angle [rad] between the same two poses.
+        reprojection_rms: RMS corner reprojection error [px] (REFINED only).
     """
 
     method: str
@@ -56,6 +59,7 @@ class HandEyeResult:
     T_flange_marker: np.ndarray
     residual_translation: np.ndarray = field(repr=False)
     residual_rotation: np.ndarray = field(repr=False)
+    reprojection_rms: float | None = None
 
     @property
     def rms_translation(self) -> float:
@@ -180,3 +184,65 @@ def pose_error(T_estimate: np.ndarray, T_truth: np.ndarray) -> tuple[float, floa
     return float(np.linalg.norm(T_estimate[:3, 3] - T_truth[:3, 3])), rotation_angle(
         T_estimate[:3, :3].T @ T_truth[:3, :3]
     )
+
+
+def _pose_vector(T: np.ndarray) -> np.ndarray:
+    return np.r_[cv2.Rodrigues(T[:3, :3])[0].ravel(), T[:3, 3]]
+
+
+def _pose_matrix(v: np.ndarray) -> np.ndarray:
+    return make_transform(cv2.Rodrigues(v[:3])[0], v[3:])
+
+
+def refine_by_reprojection(
+    T_base_flange: Sequence[npt.ArrayLike],
+    T_camera_marker: Sequence[npt.ArrayLike],
+    corners: Sequence[npt.ArrayLike],
+    K: npt.ArrayLike,
+    marker_length: float,
+    initial: HandEyeResult,
+    *,
+    loss_scale: float = 1.0,
+) -> HandEyeResult:
+    """Refine T_base_camera and T_flange_marker together by minimising the marker corners' reprojection error.
+
+    The OpenCV solvers work on per-image marker poses, whose rotation is poorly determined for a small,
+    nearly fronto-parallel marker (IPPE's two solutions are close and noise can flip them). Here the 12
+    unknowns are fitted to all 4N detected corners directly (Levenberg-Marquardt style trust region,
+    soft-L1 loss with ``loss_scale`` [px] so that a stray corner cannot dominate), which is the maximum
+    likelihood estimate under pixel noise.
+
+    Args:
+        T_base_flange: Flange poses (4x4) reported by the robot.
+        T_camera_marker: The per-image marker poses (for residuals comparable with the other methods).
+        corners: Detected (4, 2) corners per sample, ArUco order.
+        K: Camera matrix used for detection.
+        marker_length: Marker side [m].
+        initial: Starting point (an OpenCV method's result).
+    """
+    from scipy.optimize import least_squares
+
+    from twin.calib.aruco import marker_object_points
+
+    Tbf = [np.asarray(T, dtype=np.float64) for T in T_base_flange]
+    observed = np.array([np.asarray(c, dtype=np.float64).reshape(4, 2) for c in corners])
+    K = np.asarray(K, dtype=np.float64)
+    obj = np.c_[marker_object_points(marker_length), np.ones(4)]
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        T_camera_base = invert(_pose_matrix(x[:6]))
+        T_fm = _pose_matrix(x[6:])
+        out = []
+        for T, uv in zip(Tbf, observed, strict=True):
+            p = (T_camera_base @ T @ T_fm @ obj.T)[:3].T
+            proj = p @ K.T
+            out.append((proj[:, :2] / proj[:, 2:3] - uv).ravel())
+        return np.concatenate(out)
+
+    x0 = np.r_[_pose_vector(initial.T_base_camera), _pose_vector(initial.T_flange_marker)]
+    fit = least_squares(residuals, x0, loss="soft_l1", f_scale=loss_scale, x_scale="jac")
+    T_base_camera, T_flange_marker = _pose_matrix(fit.x[:6]), _pose_matrix(fit.x[6:])
+    measured = [np.asarray(T, dtype=np.float64) for T in T_camera_marker]
+    dt, dr = _residuals(Tbf, measured, T_base_camera, T_flange_marker)
+    rms_px = float(np.sqrt(np.mean(residuals(fit.x) ** 2) * 2))  # per corner (two coordinates)
+    return HandEyeResult(REFINED, T_base_camera, T_flange_marker, dt, dr, reprojection_rms=rms_px)

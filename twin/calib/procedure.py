@@ -18,7 +18,14 @@ import cv2
 import numpy as np
 
 from twin.calib.aruco import MarkerDetector, MarkerObservation
-from twin.calib.handeye import ALL_METHODS, HandEyeResult, check_motion, solve_eye_to_hand
+from twin.calib.handeye import (
+    ALL_METHODS,
+    REFINED,
+    HandEyeResult,
+    check_motion,
+    refine_by_reprojection,
+    solve_eye_to_hand,
+)
 from twin.calib.plane import PlaneFit, detect_circle_grid, fit_plane
 from twin.calib.planner import PlannedPose
 from twin.camera import Camera
@@ -82,6 +89,8 @@ class HandEyeSamples:
 
     T_base_flange: list[np.ndarray] = field(default_factory=list)
     observations: list[MarkerObservation] = field(default_factory=list)
+    K: np.ndarray | None = None
+    marker_length: float = 0.0
     joints: list[np.ndarray] = field(default_factory=list)
     rejected: list[tuple[int, str]] = field(default_factory=list)
 
@@ -104,7 +113,7 @@ def collect_handeye_samples(
     """Visit every pose through the controller and pair what the robot and the camera report."""
     rng = rng or np.random.default_rng(0)
     detector = MarkerDetector(noise.believed_K(camera.intrinsics.K), marker_length)
-    samples = HandEyeSamples()
+    samples = HandEyeSamples(K=detector.K, marker_length=marker_length)
     for i, pose in enumerate(poses):
         controller.move_joints(pose.q)
         if not controller.wait_until_reached(move_timeout):
@@ -140,16 +149,34 @@ def collect_handeye_samples(
     return samples
 
 
-def run_handeye(samples: HandEyeSamples, methods: Sequence[str] = ALL_METHODS) -> dict[str, HandEyeResult]:
-    """Solve with each method; a method that fails on these data is left out (all failing raises)."""
+def run_handeye(samples: HandEyeSamples, methods: Sequence[str] = ALL_METHODS + (REFINED,)) -> dict[str, HandEyeResult]:
+    """Solve with each method; a method that fails on these data is left out (all failing raises).
+
+    ``REFINED`` starts from the OpenCV solution with the smallest RMS translation residual and
+    refines both unknowns on the corners' reprojection error (twin.calib.handeye.refine_by_reprojection).
+    """
     check_motion(samples.T_base_flange)
     results: dict[str, HandEyeResult] = {}
     errors = []
     for method in methods:
+        if method == REFINED:
+            continue
         try:
             results[method] = solve_eye_to_hand(samples.T_base_flange, samples.T_camera_marker, method)
         except (CalibrationError, cv2.error) as exc:  # OpenCV raises cv2.error on degenerate data
             errors.append(f"{method}: {exc}")
+    if REFINED in methods:
+        start = min(results.values(), key=lambda r: r.rms_translation) if results else None
+        if start is None:
+            start = solve_eye_to_hand(samples.T_base_flange, samples.T_camera_marker, "TSAI")
+        results[REFINED] = refine_by_reprojection(
+            samples.T_base_flange,
+            samples.T_camera_marker,
+            [o.corners for o in samples.observations],
+            samples.K,
+            samples.marker_length,
+            start,
+        )
     if not results:
         raise CalibrationError("every hand-eye method failed: " + "; ".join(errors))
     return results

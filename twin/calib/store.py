@@ -143,5 +143,7 @@ def converter_from_file(path: Path, *, width: int, height: int, K: np.ndarray, c
     check_matches(record, width=width, height=height, K=K, cell=cell, path=Path(path))
     if record.kind == "handeye":
         return DepthConverter(K, np.asarray(record.result["T_base_camera"], dtype=float))
-    fit = PlaneFit(record.method, np.asarray(record.result["H"], dtype=float), np.asarray(record.residuals["per_point_m"]))
+    fit = PlaneFit(
+        record.method, np.asarray(record.result["H"], dtype=float), np.asarray(record.residuals["per_point_m"])
+    )
     return PlaneConverter(fit, float(record.result["plane_height"]))
