@@ -2,7 +2,7 @@
 
 1. Hand-eye, 12 poses at realistic noise (0.3 px corners, 0.1 mm / 0.05 deg robot repeatability),
    over seeded trials: each method's error vs truth (median and worst).
-2. Sweep over pose counts (3 .. 30) at the same noise.
+2. Sweeps over pose counts (3 .. 30) and over corner noise (0 .. 1 px, robot noise as above).
 3. The source paper's Table 2 experiment: board circles at new places are detected, converted to
    base coordinates (hand-eye + D435-noisy depth, and nine-point plane fit), the TCP is moved there
    through the Controller, and the TCP's x, y and Euclidean errors against the truth are measured.
@@ -167,6 +167,14 @@ def main() -> None:
                 with contextlib.suppress(CalibrationError):  # too few usable poses: that trial counts as lost
                     trials.append(handeye_trial(sim, cam, n, 100 + seed, noise))
             sweep[n] = summarise(trials)
+        noise_sweep = {}
+        for corner_px in (0.0, 0.1, 0.3, 0.5, 1.0):
+            level = CalibrationNoise(corner_px=corner_px, robot_translation=1e-4, robot_rotation=np.deg2rad(0.05))
+            trials = []
+            for seed in range(args.sweep_trials):
+                with contextlib.suppress(CalibrationError):
+                    trials.append(handeye_trial(sim, cam, 12, 200 + seed, level))
+            noise_sweep[f"{corner_px}px"] = summarise(trials)
         poses = CalibrationPlanner(sim, cam.intrinsics, cam.T_base_camera).plan(12, seed=7)
         with SimController(sim=sim) as controller:
             samples = collect_handeye_samples(
@@ -184,6 +192,7 @@ def main() -> None:
         "handeye_12_poses": summarise(main_trials),
         "handeye_noise_free": {k: {"mm": round(v[0], 3), "deg": round(v[1], 4)} for k, v in noise_free.items()},
         "pose_count_sweep": {str(k): v for k, v in sweep.items()},
+        "corner_noise_sweep_12_poses": noise_sweep,
         "table2": table2(est, 7, noise),
         "table2_handeye_error": {"mm": round(pose_error(est, cam.T_base_camera)[0] * 1000, 3)},
         "wall_s": round(time.perf_counter() - t0, 1),
