@@ -14,7 +14,9 @@ from twin.geometry import invert, make_transform, random_rotation
 def synthetic_poses(rng: np.random.Generator, n: int = 12):
     T_base_camera = make_transform(random_rotation(rng), [0.52, 0.1, 0.8])
     T_flange_marker = make_transform(random_rotation(rng), [0.085, 0.0, 0.006])
-    T_base_flange = [make_transform(random_rotation(rng), rng.uniform([0.3, -0.2, 0.2], [0.7, 0.2, 0.5])) for _ in range(n)]
+    T_base_flange = [
+        make_transform(random_rotation(rng), rng.uniform([0.3, -0.2, 0.2], [0.7, 0.2, 0.5])) for _ in range(n)
+    ]
     T_camera_marker = [invert(T_base_camera) @ T @ T_flange_marker for T in T_base_flange]
     return T_base_camera, T_flange_marker, T_base_flange, T_camera_marker
 

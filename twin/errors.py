@@ -67,3 +67,7 @@ class SerialLinkError(MotionError):
 
 class CabinetFaultError(MotionError):
     """The controller cabinet refused a command or reported a fault (joint limit, stuck joint, watchdog)."""
+
+
+class CheckpointError(TwinError):
+    """A detector checkpoint is missing, corrupt, or does not fit the data (class count, names)."""

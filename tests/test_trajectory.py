@@ -1,0 +1,135 @@
+"""Trajectories: velocity and acceleration limits at every sample, exact ends, straight Cartesian lines."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from twin.control.ik import ArmIK, top_down_pose
+from twin.control.kinematics import tcp_positions
+from twin.control.safety import MotionLimits
+from twin.control.trajectory import (
+    JointTrajectory,
+    Trapezoid,
+    concatenate,
+    plan_cartesian_line,
+    plan_joint_move,
+    stop_profile,
+)
+from twin.errors import ConfigError, UnreachableError
+from twin.sim.grasp_trial import READY_QPOS
+
+LIMITS = MotionLimits()
+#: Relative slack for finite-difference checks (the analytic samples are checked exactly).
+FD_SLACK = 1.02
+
+
+@pytest.fixture(scope="module")
+def ik() -> ArmIK:
+    return ArmIK()
+
+
+def _assert_within_limits(traj: JointTrajectory, qd_max: np.ndarray, qdd_max: np.ndarray) -> None:
+    """Analytic samples within the limits, and finite differences of the positions too."""
+    assert (np.abs(traj.velocities) <= qd_max * (1 + 1e-9)).all()
+    assert (np.abs(traj.accelerations) <= qdd_max * (1 + 1e-9)).all()
+    if len(traj.times) > 2:
+        dt = np.diff(traj.times)[:, None]
+        v = np.diff(traj.positions, axis=0) / dt
+        assert (np.abs(v) <= qd_max * FD_SLACK).all()
+        a = np.diff(v, axis=0) / dt[1:]
+        assert (np.abs(a) <= qdd_max * FD_SLACK).all()
+
+
+joint_vectors = st.lists(st.floats(-3.0, 3.0), min_size=6, max_size=6).map(np.array)
+
+
+@settings(max_examples=60, deadline=None)
+@given(q0=joint_vectors, q1=joint_vectors, speed=st.floats(0.1, 1.0))
+def test_joint_moves_respect_the_limits_at_every_sample_and_end_exactly(q0, q1, speed) -> None:
+    traj = plan_joint_move(q0, q1, LIMITS.qd_max, LIMITS.qdd_max, speed=speed, dt=0.008)
+    _assert_within_limits(traj, LIMITS.qd_max * speed, LIMITS.qdd_max * speed**2)
+    np.testing.assert_allclose(traj.start, q0, atol=1e-12)
+    np.testing.assert_allclose(traj.end, q1, atol=1e-12)
+    np.testing.assert_allclose(traj.velocities[[0, -1]], 0.0, atol=1e-12)
+    # the step per sample can never exceed the safety layer's limit
+    assert np.abs(np.diff(traj.positions, axis=0)).max(initial=0.0) <= LIMITS.max_step
+
+
+def test_joint_move_is_as_fast_as_the_bottleneck_joint_allows() -> None:
+    q0 = np.zeros(6)
+    q1 = np.array([2.0, 0.5, -0.3, 0.0, 1.0, 0.2])
+    traj = plan_joint_move(q0, q1, LIMITS.qd_max, LIMITS.qdd_max)
+    # joint 0 alone: trapezoid over 2 rad at pi rad/s and 4 rad/s^2
+    alone = Trapezoid.plan(2.0, np.pi, 4.0).duration
+    assert traj.duration == pytest.approx(alone, rel=1e-9)
+    # at the peak one joint is at its speed limit or at its acceleration limit for the whole ramp
+    assert np.abs(traj.velocities[:, 0]).max() == pytest.approx(np.pi, rel=1e-6) or np.allclose(
+        np.abs(traj.accelerations[1:-1, 0]).max(), 4.0
+    )
+    slow = plan_joint_move(q0, q1, LIMITS.qd_max, LIMITS.qdd_max, speed=0.5)
+    assert slow.duration == pytest.approx(2 * traj.duration, rel=0.01)
+
+
+def test_trapezoid_profile_reaches_the_distance_at_rest() -> None:
+    for distance, v, a in [(1.0, 0.5, 2.0), (0.01, 3.0, 4.0)]:  # with and without a cruise phase
+        profile = Trapezoid.plan(distance, v, a)
+        s, sd, sdd = profile.evaluate(np.linspace(0.0, profile.duration, 2001))
+        assert s[-1] == pytest.approx(distance) and sd[-1] == pytest.approx(0.0, abs=1e-12)
+        assert sd.max() <= v + 1e-12 and np.abs(sdd).max() <= a
+        assert (np.diff(s) >= -1e-15).all()
+
+
+def test_stop_profile_brakes_to_rest_within_the_acceleration_limits() -> None:
+    q = np.zeros(6)
+    qd = np.array([3.0, -2.0, 1.0, 0.0, 0.5, -3.1])
+    brake = stop_profile(q, qd, LIMITS.qdd_max)
+    assert brake.duration == pytest.approx(np.max(np.abs(qd) / LIMITS.qdd_max), rel=1e-6)
+    np.testing.assert_allclose(brake.velocities[0], qd)
+    np.testing.assert_allclose(brake.velocities[-1], 0.0, atol=1e-12)
+    assert (np.abs(brake.accelerations) <= LIMITS.qdd_max + 1e-9).all()
+    # the braking distance is v^2 / (2 a) along the direction of motion
+    np.testing.assert_allclose(brake.end, qd * brake.duration / 2, atol=1e-9)
+
+
+def test_cartesian_descent_is_a_straight_line_within_the_limits(ik: ArmIK) -> None:
+    T0 = top_down_pose([0.50, 0.10, 0.15], yaw=0.4)
+    T1 = top_down_pose([0.50, 0.10, 0.02], yaw=0.4)
+    q0 = ik.solve(T0, READY_QPOS).q
+    traj = plan_cartesian_line(ik, T0, T1, q0, LIMITS.qd_max, LIMITS.qdd_max, tcp_speed=0.25, tcp_accel=1.0)
+    _assert_within_limits(traj, LIMITS.qd_max, LIMITS.qdd_max)
+    p = tcp_positions(traj.positions)
+    # every sample on the line x = 0.5, y = 0.1 (within the IK tolerance) and z monotone
+    off_line = np.linalg.norm(p[:, :2] - [0.50, 0.10], axis=1)
+    assert off_line.max() < 0.3e-3
+    assert (np.diff(p[:, 2]) <= 1e-5).all()
+    np.testing.assert_allclose(p[-1], T1[:3, 3], atol=2e-4)
+    tcp_speed = np.linalg.norm(np.diff(p, axis=0), axis=1) / np.diff(traj.times)
+    assert tcp_speed.max() <= 0.25 * FD_SLACK
+    assert traj.duration < 1.5  # 13 cm at 0.25 m/s and 1 m/s^2: about 0.77 s, not crawling
+
+
+def test_cartesian_line_out_of_reach_raises(ik: ArmIK) -> None:
+    T0 = top_down_pose([0.60, 0.0, 0.10])
+    q0 = ik.solve(T0, READY_QPOS).q
+    with pytest.raises(UnreachableError, match="unreachable at s="):
+        plan_cartesian_line(ik, T0, top_down_pose([1.60, 0.0, 0.10]), q0, LIMITS.qd_max, LIMITS.qdd_max)
+
+
+def test_segments_concatenate_only_where_they_join() -> None:
+    a = plan_joint_move(np.zeros(6), np.full(6, 0.3), LIMITS.qd_max, LIMITS.qdd_max)
+    b = plan_joint_move(np.full(6, 0.3), np.zeros(6), LIMITS.qd_max, LIMITS.qdd_max)
+    both = concatenate([a, b])
+    assert both.duration == pytest.approx(a.duration + b.duration)
+    assert (np.diff(both.times) > 0).all()
+    with pytest.raises(ConfigError, match="do not join"):
+        concatenate([a, a])
+
+
+def test_trajectory_shapes_are_validated() -> None:
+    with pytest.raises(ConfigError, match="shape"):
+        JointTrajectory(np.zeros(2), np.zeros((2, 5)), np.zeros((2, 6)), np.zeros((2, 6)))
+    with pytest.raises(ConfigError, match="increasing"):
+        JointTrajectory(np.zeros(2), np.zeros((2, 6)), np.zeros((2, 6)), np.zeros((2, 6)))

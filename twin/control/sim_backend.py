@@ -1,0 +1,321 @@
+"""The simulated backend: the Controller interface on a MuJoCo :class:`twin.sim.cell.SimCell`.
+
+The arm moves only through its position servos, in physics (qpos is never written to move it). At
+every physics step the trajectory is sampled at the simulated time and the servo command is
+
+    ctrl = q_des + (kv / kp) * qd_des + (M(q) qdd_des + b * qd_des) / kp
+
+so that the servo force ``kp (ctrl - q) - kv qd`` becomes ``kp (q_des - q) + kv (qd_des - qd)`` plus the
+torque that accelerates the arm (mass matrix M including armature, joint damping b): velocity and
+acceleration feed-forward through the position servo. Without it the 0.2 s lag of the kp 2000 / kv 400
+servos would put the TCP centimetres behind the plan. Gravity of the arm and gripper is compensated in
+the model; a held part is not, so the backend adds the integral term of a cabinet's PID servo (time
+``INTEGRAL_TIME``, clamped to ``INTEGRAL_LIMIT``) on top of the command, which removes the payload sag.
+
+The gripper is a force-limited position servo on the sum of both finger slides: the squeeze force is
+set per command through ``model.actuator_forcerange``, contacts with parts are physical.
+
+Two clocks: by default the simulation is synchronous - simulated time advances only inside
+``wait_until_reached`` and ``advance``, as fast as the CPU allows. With ``realtime=True`` a background
+thread steps the physics paced to the wall clock (times ``pace``), like a real cabinet.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from twin.control.controller import Controller
+from twin.control.safety import MotionLimits
+from twin.control.trajectory import JointTrajectory, stop_profile
+from twin.errors import ConfigError, MotionError
+from twin.sim.cell import SimCell
+
+#: Joint and finger speeds below which the arm / gripper count as at rest [rad/s], [m/s].
+REST_JOINT_SPEED = 2e-3
+REST_FINGER_SPEED = 2e-3
+#: Integral time [s] of the servo's I term (PID with Ki = kp / INTEGRAL_TIME; stable for
+#: INTEGRAL_TIME > M / kv, a few milliseconds here) and its anti-windup clamp [rad].
+INTEGRAL_TIME = 0.2
+INTEGRAL_LIMIT = 0.01
+#: Lag [s] behind the wall clock after which the real-time loop re-anchors instead of catching up.
+MAX_REALTIME_LAG = 0.02
+#: Physics steps between integral updates while the arm holds still.
+HOLD_CHUNK = 5
+#: Time [s] after a gripper command before the fingers may count as arrived (they start at rest).
+GRIPPER_MIN_TRAVEL_TIME = 0.05
+#: Physics time between the checks of wait_until_reached when no trajectory runs [s].
+CHECK_PERIOD = 0.01
+
+
+@dataclass(frozen=True)
+class ExecutionLog:
+    """What the simulated arm was told and did, one row per physics step.
+
+    Attributes:
+        times: Simulated time (N,) [s].
+        q_desired: Trajectory sample (N, 6) [rad] (the target, not the feed-forward servo command).
+        q_measured: Joint angles (N, 6) [rad] after the step.
+    """
+
+    times: np.ndarray
+    q_desired: np.ndarray
+    q_measured: np.ndarray
+
+
+class SimController(Controller):
+    """The simulated arm + gripper.
+
+    Args:
+        sim: The cell to drive; when None, one is built on connect with ``parts`` and ``seed``.
+        parts: Part classes of the cell built on connect.
+        seed: Seed of the part drop poses of that cell.
+        realtime: Step the physics in a background thread paced to the wall clock.
+        pace: Simulated seconds per wall second in real-time mode (1 = real time).
+        feedforward: Feed velocity and acceleration forward through the servos (off only to show why).
+        record: Keep an :class:`ExecutionLog` of every physics step while a trajectory runs.
+        sleep: Let bodies at rest sleep (MuJoCo's island sleeping, mjENBL_SLEEP) while connected: parts
+            lying untouched cost nothing until the gripper or another body wakes them; about ten times
+            less CPU per step with 12 resting parts. Restored on disconnect.
+        limits: Safety limits (UR5e defaults; the home pose is taken from the cell's keyframe).
+    """
+
+    name = "sim"
+
+    def __init__(
+        self,
+        sim: SimCell | None = None,
+        *,
+        parts: Sequence[str] = (),
+        seed: int = 0,
+        realtime: bool = False,
+        pace: float = 1.0,
+        feedforward: bool = True,
+        record: bool = False,
+        sleep: bool = False,
+        limits: MotionLimits | None = None,
+    ):
+        super().__init__(limits)
+        if sim is not None and not isinstance(sim, SimCell):
+            raise ConfigError(f"sim must be a SimCell, got {type(sim).__name__}")
+        if not (np.isfinite(pace) and pace > 0):
+            raise ConfigError(f"pace must be a positive number of simulated seconds per wall second, got {pace!r}")
+        self.sim = sim
+        self._parts = tuple(parts)
+        self._seed = seed
+        self.realtime = bool(realtime)
+        self.pace = float(pace)
+        self.feedforward = bool(feedforward)
+        self.record = bool(record)
+        self.sleep = bool(sleep)
+        self._saved_enableflags: int | None = None
+        self._traj: JointTrajectory | None = None
+        self._t0 = 0.0
+        self._gripper_busy_until = 0.0
+        self._hold = np.zeros(6)
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._running = threading.Event()
+        self._log: list[tuple[float, np.ndarray, np.ndarray]] = []
+
+    # ---- connection ---------------------------------------------------------------------------
+
+    def _connect(self) -> None:
+        if self.sim is None:
+            self.sim = SimCell.build(list(self._parts), seed=self._seed)
+        sim = self.sim
+        m = sim.model
+        ids = sim.arm_actuator_ids
+        self._kp = m.actuator_gainprm[ids, 0].copy()
+        self._kv = -m.actuator_biasprm[ids, 2].copy()
+        self._damping = m.dof_damping[sim.arm_dof_adr].copy()
+        if sim.grip_actuator_id < 0:
+            raise MotionError("the cell has no gripper actuator; build it with the gripper attached")
+        self._grip_tendon = int(m.actuator_trnid[sim.grip_actuator_id, 0])
+        finger = m.joint("gripper/left_finger_joint")
+        self._finger_dofs = [int(finger.dofadr[0]), int(m.joint("gripper/right_finger_joint").dofadr[0])]
+        self._mulM_in = np.zeros(m.nv)
+        self._mulM_out = np.zeros(m.nv)
+        # Hold where the arm is.
+        self._hold = sim.arm_qpos
+        self._integral = np.zeros(6)
+        sim.data.ctrl[ids] = self._hold
+        self._traj = None
+        self._log.clear()
+        if self.sleep:
+            self._saved_enableflags = int(m.opt.enableflags)
+            m.opt.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+        if self.realtime:
+            self._running.set()
+            self._thread = threading.Thread(target=self._realtime_loop, name="sim-controller", daemon=True)
+            self._thread.start()
+
+    def _disconnect(self) -> None:
+        self._running.clear()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        with self._lock:
+            self._traj = None
+            if self._saved_enableflags is not None:
+                self.sim.model.opt.enableflags = self._saved_enableflags
+                self._saved_enableflags = None
+
+    # ---- state --------------------------------------------------------------------------------
+
+    def _read_joints(self) -> np.ndarray:
+        with self._lock:
+            return self.sim.arm_qpos
+
+    def _read_gripper(self) -> float:
+        with self._lock:
+            return float(self.limits.gripper_max_opening - self.sim.data.ten_length[self._grip_tendon])
+
+    def _clock(self) -> float:
+        return float(self.sim.data.time)
+
+    def _is_moving(self) -> bool:
+        return self._traj is not None
+
+    def execution_log(self) -> ExecutionLog:
+        """The recorded steps since connect (``record=True``)."""
+        with self._lock:
+            if not self._log:
+                return ExecutionLog(np.zeros(0), np.zeros((0, 6)), np.zeros((0, 6)))
+            t, qd, qm = zip(*self._log, strict=True)
+            return ExecutionLog(np.array(t), np.array(qd), np.array(qm))
+
+    # ---- commands -----------------------------------------------------------------------------
+
+    def _execute(self, trajectory: JointTrajectory) -> None:
+        with self._lock:
+            self._traj = trajectory
+            self._t0 = float(self.sim.data.time)
+
+    def _stop(self) -> None:
+        with self._lock:
+            if self._traj is None:
+                return
+            q, qd, _ = self._traj.sample(self.sim.data.time - self._t0)
+            self._traj = stop_profile(q, qd, self.limits.qdd_max, dt=self.limits.command_period)
+            self._t0 = float(self.sim.data.time)
+
+    def _set_gripper(self, opening: float, force: float) -> None:
+        with self._lock:
+            m, a = self.sim.model, self.sim.grip_actuator_id
+            m.actuator_forcerange[a] = (-force, force)
+            lo, hi = m.actuator_ctrlrange[a]
+            self.sim.data.ctrl[a] = float(np.clip(self.limits.gripper_max_opening - opening, lo, hi))
+            self._gripper_busy_until = float(self.sim.data.time) + GRIPPER_MIN_TRAVEL_TIME
+
+    # ---- physics ------------------------------------------------------------------------------
+
+    def _servo_command(self) -> None:
+        """Set the arm servo commands for the current simulated time (before a physics step)."""
+        sim = self.sim
+        t = sim.data.time - self._t0
+        traj = self._traj
+        assert traj is not None
+        if t >= traj.duration:
+            self._hold = traj.end.copy()
+            self._traj = None
+            sim.data.ctrl[sim.arm_actuator_ids] = self._hold + self._integral
+            return
+        q, qd, qdd = traj.sample(t)
+        self._integrate(q, sim.model.opt.timestep)
+        ctrl = q + self._integral
+        if self.feedforward:
+            self._mulM_in[sim.arm_dof_adr] = qdd
+            mujoco.mj_mulM(sim.model, sim.data, self._mulM_out, self._mulM_in)
+            # Coriolis/centrifugal (and the uncompensated tool weight): the bias force less gravcomp,
+            # from the last forward pass.
+            d, dofs = sim.data, sim.arm_dof_adr
+            bias = d.qfrc_bias[dofs] - d.qfrc_gravcomp[dofs]
+            tau = self._mulM_out[dofs] + self._damping * qd + bias
+            ctrl = ctrl + (self._kv / self._kp) * qd + tau / self._kp
+        sim.data.ctrl[sim.arm_actuator_ids] = ctrl
+
+    def _integrate(self, q_desired: np.ndarray, duration: float) -> None:
+        """Advance the servo's integral term over ``duration`` [s] of error ``q_desired - q``."""
+        error = q_desired - self.sim.data.qpos[self.sim.arm_qpos_adr]
+        self._integral = np.clip(self._integral + error * (duration / INTEGRAL_TIME), -INTEGRAL_LIMIT, INTEGRAL_LIMIT)
+
+    def _step(self, n: int) -> None:
+        """Advance ``n`` physics steps, updating the servo commands while a trajectory runs."""
+        sim = self.sim
+        dt = sim.model.opt.timestep
+        while n > 0 and self._traj is None:  # holding: integral updates in chunks
+            k = min(n, HOLD_CHUNK)
+            self._integrate(self._hold, k * dt)
+            sim.data.ctrl[sim.arm_actuator_ids] = self._hold + self._integral
+            sim.step(k)
+            n -= k
+        for _ in range(n):
+            if self._traj is None:
+                self._integrate(self._hold, dt)
+                sim.data.ctrl[sim.arm_actuator_ids] = self._hold + self._integral
+                sim.step(1)
+                continue
+            traj = self._traj
+            self._servo_command()
+            sim.step(1)
+            if self.record:  # the plan at the time the measurement is taken: after the step
+                t = float(sim.data.time)
+                self._log.append((t, traj.sample(t - self._t0)[0], sim.arm_qpos))
+
+    def _steps(self, seconds: float) -> int:
+        return max(1, round(seconds / self.sim.model.opt.timestep))
+
+    def advance(self, seconds: float) -> None:
+        """Let ``seconds`` [s] of simulated time pass (synchronous mode), or wait that long (real-time mode)."""
+        self._require_connected("advance")
+        if self.realtime:
+            time.sleep(seconds / self.pace)
+            return
+        with self._lock:
+            self._step(self._steps(seconds))
+
+    def _at_rest(self) -> bool:
+        d = self.sim.data
+        arm = np.abs(d.qvel[self.sim.arm_dof_adr]).max() < REST_JOINT_SPEED
+        fingers = np.abs(d.qvel[self._finger_dofs]).max() < REST_FINGER_SPEED and d.time >= self._gripper_busy_until
+        return bool(arm and fingers)
+
+    def _reached(self, tolerance: float) -> bool:
+        return self._traj is None and np.abs(self.sim.arm_qpos - self._hold).max() < tolerance and self._at_rest()
+
+    def _wait_until_reached(self, timeout: float, tolerance: float) -> bool:
+        if self.realtime:
+            deadline = time.monotonic() + timeout / self.pace
+            while time.monotonic() < deadline:
+                with self._lock:
+                    if self._reached(tolerance):
+                        return True
+                time.sleep(0.005)
+            with self._lock:
+                return self._reached(tolerance)
+        with self._lock:
+            t_end = self.sim.data.time + timeout
+            chunk = self._steps(CHECK_PERIOD)
+            while self.sim.data.time < t_end:
+                if self._reached(tolerance):
+                    return True
+                self._step(chunk)
+            return self._reached(tolerance)
+
+    def _realtime_loop(self) -> None:
+        chunk = self._steps(CHECK_PERIOD / 2)
+        wall0, sim0 = time.monotonic(), float(self.sim.data.time)
+        while self._running.is_set():
+            with self._lock:
+                self._step(chunk)
+                ahead = (self.sim.data.time - sim0) / self.pace - (time.monotonic() - wall0)
+            if ahead > 0:
+                time.sleep(ahead)
+            elif ahead < -MAX_REALTIME_LAG:  # fell behind (a busy CPU): carry on from now, never race to catch up
+                wall0, sim0 = time.monotonic(), float(self.sim.data.time)
