@@ -172,6 +172,21 @@ class SimCamera(Camera):
         depth[zbuf <= 0.0] = 0.0  # nothing hit before the far plane: no reading
         return depth
 
+    def render_segmentation(self, option: mujoco.MjvOption | None = None) -> np.ndarray:
+        """One segmentation pass: (H, W) uint16 instance labels (part index + 1, 0 = no part).
+
+        Args:
+            option: Visualisation option of the pass (which geom groups are drawn); None uses the
+                camera's own segmentation option (everything but the background surfaces).
+        """
+        self._update(option or self._seg_option)
+        return self._segment(np.concatenate([[0], self._geom_label]).astype(np.uint16), offset=1)
+
+    def upload_texture(self, texid: int) -> None:
+        """Send texture ``texid`` to the renderer again after its ``model.tex_data`` was edited in place."""
+        self._gl.make_current()
+        mujoco.mjr_uploadTexture(self.cell.model, self._con, texid)
+
     def render_geom_ids(self) -> np.ndarray:
         """Segmentation by geom: (H, W) int32 geom id of every pixel, -1 where no geom was hit."""
         self._update()

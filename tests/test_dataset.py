@@ -1,0 +1,300 @@
+"""`twin dataset`: determinism, labels that match the masks, YOLO = COCO, splits, resume, bad input."""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from twin.cli import main
+from twin.data import layout
+from twin.data.config import DatasetConfig
+from twin.data.generate import generate_dataset
+from twin.data.labels import labelling_decision, mask_boxes, parse_yolo_line, yolo_line
+from twin.data.splits import assign_splits, split_counts
+from twin.errors import ConfigError, OutputError, SceneError
+
+NUM, SEED = 12, 3
+
+
+def small_config(**changes) -> DatasetConfig:
+    return DatasetConfig(**{"num": NUM, "seed": SEED, "masks": True, **changes})
+
+
+def dataset_files(root: Path) -> dict[str, bytes]:
+    """Every file of a dataset by relative path; data.yaml without its absolute ``path`` line."""
+    out = {}
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            data = p.read_bytes()
+            if p.name == "data.yaml":
+                data = b"\n".join(line for line in data.splitlines() if not line.startswith(b"path:"))
+            out[str(p.relative_to(root))] = data
+    return out
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("ref") / "ds"
+    summary = generate_dataset(out, small_config(), workers=1, progress=False)
+    assert summary["complete"] and summary["images_written"] == NUM
+    return out
+
+
+def test_layout_and_ultralytics_files(reference: Path) -> None:
+    data = yaml.safe_load((reference / "data.yaml").read_text())
+    assert data["path"] == str(reference.resolve())
+    assert (data["train"], data["val"], data["test"]) == ("images/train", "images/val", "images/test")
+    assert data["names"] == {
+        0: "screwdriver",
+        1: "valve",
+        2: "tee_valve",
+        3: "elbow",
+        4: "six_port_valve",
+        5: "flange_coupling",
+    }
+    for split in ("train", "val", "test"):
+        images = sorted(p.stem for p in (reference / "images" / split).glob("*.png"))
+        labels = sorted(p.stem for p in (reference / "labels" / split).glob("*.txt"))
+        assert images == labels  # ultralytics pairs images/X/N.png with labels/X/N.txt
+    rgb = cv2.imread(str(next((reference / "images" / "train").glob("*.png"))), cv2.IMREAD_UNCHANGED)
+    assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
+    assert not list(reference.rglob(".*.tmp"))
+
+
+def test_split_sizes_follow_the_ratio(reference: Path) -> None:
+    counts = {s: len(list((reference / "images" / s).glob("*.png"))) for s in ("train", "val", "test")}
+    assert counts == {"train": 8, "val": 2, "test": 2}
+    assert split_counts(4068, (4, 1, 1)) == (2712, 678, 678)
+    assert split_counts(10, (1, 1, 1)) == (4, 3, 3)
+    assert split_counts(7, (1, 0, 0)) == (7, 0, 0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    num=st.integers(1, 500),
+    views=st.integers(1, 8),
+    ratio=st.tuples(st.integers(0, 9), st.integers(0, 9), st.integers(0, 9)).filter(lambda r: sum(r) > 0),
+    seed=st.integers(0, 2**20),
+)
+def test_split_assignment_is_exact_and_seeded(num: int, views: int, ratio: tuple, seed: int) -> None:
+    splits = assign_splits(num, views, ratio, seed)
+    counts = split_counts(num, ratio)
+    assert [splits.count(s) for s in ("train", "val", "test")] == list(counts)
+    assert all(abs(c - num * r / sum(ratio)) < 1 for c, r in zip(counts, ratio, strict=True))
+    assert splits == assign_splits(num, views, ratio, seed)
+    # scenes are kept together except where a split boundary cuts one: at most two scenes straddle
+    scenes = {}
+    for i, s in enumerate(splits):
+        scenes.setdefault(i // views, set()).add(s)
+    assert sum(len(v) > 1 for v in scenes.values()) <= 2
+
+
+def test_every_label_box_matches_its_mask(reference: Path) -> None:
+    checked = 0
+    for gt_file in sorted((reference / "gt").glob("*.json")):
+        gt = json.loads(gt_file.read_text())
+        split, stem = gt["split"], gt_file.stem
+        mask = cv2.imread(str(reference / "masks" / split / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        lines = (reference / "labels" / split / f"{stem}.txt").read_text().splitlines()
+        labelled = [inst for inst in gt["instances"] if inst["labelled"]]
+        assert len(lines) == len(labelled)
+        for line, inst in zip(lines, labelled, strict=True):
+            ys, xs = np.nonzero(mask == inst["instance"] + 1)
+            tight = [xs.min(), ys.min(), xs.max() + 1 - xs.min(), ys.max() + 1 - ys.min()]
+            assert inst["bbox_xywh"] == [int(v) for v in tight]
+            assert inst["visible_pixels"] == xs.size
+            cls, box = parse_yolo_line(line, gt["width"], gt["height"])
+            assert cls == inst["class_id"]
+            np.testing.assert_allclose(box, tight, atol=1e-3)
+            checked += 1
+        for inst in gt["instances"]:
+            assert 0 <= inst["visible_pixels"] <= inst["alone_pixels"] or inst["visible_pixels"] == 0
+            assert (inst["visible_pixels"] >= 20 and inst["visible_fraction"] >= 0.15) or not inst["labelled"]
+            if not inst["labelled"]:
+                assert inst["reason"]
+        assert np.array(gt["K"]).shape == (3, 3) and np.array(gt["T_base_camera"]).shape == (4, 4)
+    assert checked > 20
+
+
+def test_yolo_and_coco_agree(reference: Path) -> None:
+    for split in ("train", "val", "test"):
+        coco = json.loads((reference / f"coco_{split}.json").read_text())
+        assert [c["name"] for c in coco["categories"]] == list(DatasetConfig(num=1).classes)
+        by_image: dict[int, list] = {}
+        for ann in coco["annotations"]:
+            by_image.setdefault(ann["image_id"], []).append(ann)
+        assert len({a["id"] for a in coco["annotations"]}) == len(coco["annotations"])
+        for image in coco["images"]:
+            stem = Path(image["file_name"]).stem
+            assert (reference / image["file_name"]).exists() and image["file_name"].startswith(f"images/{split}/")
+            lines = (reference / "labels" / split / f"{stem}.txt").read_text().splitlines()
+            anns = by_image.get(image["id"], [])
+            assert len(lines) == len(anns)
+            for line, ann in zip(lines, anns, strict=True):
+                cls, box = parse_yolo_line(line, image["width"], image["height"])
+                assert cls == ann["category_id"]
+                np.testing.assert_allclose(box, ann["bbox"], atol=1e-3)
+
+
+def test_same_seed_same_bytes_any_worker_count_and_other_seed_differs(reference: Path, tmp_path: Path) -> None:
+    again = tmp_path / "again"
+    generate_dataset(again, small_config(), workers=2, progress=False)
+    assert dataset_files(again) == dataset_files(reference)
+    other = tmp_path / "other"
+    generate_dataset(other, small_config(seed=SEED + 1, num=4), workers=1, progress=False)
+    assert (other / "gt" / "000000.json").read_bytes() != (reference / "gt" / "000000.json").read_bytes()
+
+
+def test_resume_after_killing_the_generator_gives_the_same_dataset(reference: Path, tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "twin.cli", "dataset", "--out", str(out), "--num", str(NUM), "--seed", str(SEED)]
+    cmd += ["--masks", "--workers", "2", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(layout.finished_images(out)) < 3 and proc.poll() is None:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = layout.finished_images(out)
+    assert 0 < len(done) < NUM, "the generator should have been killed mid-run"
+    assert not (out / "data.yaml").exists()
+    summary = generate_dataset(out, small_config(), workers=1, progress=False)
+    assert summary["images_skipped"] == len(done) and summary["images_written"] == NUM - len(done)
+    assert dataset_files(out) == dataset_files(reference)
+
+
+def test_full_disk_keeps_finished_images_and_resumes(reference: Path, tmp_path: Path, monkeypatch) -> None:
+    out = tmp_path / "full"
+    real_write = layout.write_bytes_atomic
+    calls = {"n": 0}
+
+    def failing_write(path: Path, data: bytes) -> None:
+        calls["n"] += 1
+        if calls["n"] > 14:  # a few images in, the disk fills up
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_write(path, data)
+
+    monkeypatch.setattr(layout, "write_bytes_atomic", failing_write)
+    with pytest.raises(OutputError, match="disk full.*resume"):
+        generate_dataset(out, small_config(), workers=1, progress=False)
+    done = layout.finished_images(out)
+    assert 0 < len(done) < NUM
+    monkeypatch.setattr(layout, "write_bytes_atomic", real_write)
+    files = dataset_files(reference)
+    for index in done:  # finished images are whole and unchanged
+        rel = f"gt/{index:06d}.json"
+        assert (out / rel).read_bytes() == files[rel]
+    generate_dataset(out, small_config(), workers=1, progress=False)
+    assert dataset_files(out) == files
+
+
+def test_alone_pixels_equal_each_instance_rendered_by_itself() -> None:
+    from twin.data.render import ALONE_GROUP, VISUAL_GROUP, DatasetRenderer
+
+    renderer = DatasetRenderer(DatasetConfig(num=40, seed=1))
+    try:
+        for scene in range(10):
+            layout_ = renderer.layout_scene(scene)
+            if layout_["pile"] and len(layout_["classes"]) >= 4:
+                break
+        else:
+            pytest.fail("no pile scene among the first 10")
+        image = renderer._render_view(layout_, 0, 0)
+        m = renderer.model
+        occluded = 0
+        for inst in image.gt["instances"]:
+            if inst["visible_pixels"] == 0:
+                continue
+            geoms = renderer.part_bodies[layout_["pool_instances"][inst["instance"]]].visual_geoms
+            m.geom_group[geoms] = ALONE_GROUP
+            alone = renderer.camera.render_segmentation(renderer._alone_option)
+            m.geom_group[geoms] = VISUAL_GROUP
+            assert inst["alone_pixels"] == int((alone > 0).sum())
+            assert inst["visible_pixels"] <= inst["alone_pixels"]
+            occluded += inst["visible_fraction"] < 0.999
+        assert occluded >= 1  # a pile hides something
+    finally:
+        renderer.close()
+
+
+def test_label_helpers() -> None:
+    seg = np.zeros((10, 20), np.uint16)
+    seg[2:5, 3:9] = 1
+    seg[7, 19] = 3
+    boxes = mask_boxes(seg, 3)
+    assert boxes[0].bbox_xywh == (3, 2, 6, 3) and boxes[0].pixels == 18
+    assert boxes[1].bbox_xywh is None and boxes[1].pixels == 0
+    assert boxes[2].bbox_xywh == (19, 7, 1, 1)
+    line = yolo_line(4, (3, 2, 6, 3), 20, 10)
+    assert line == "4 0.300000 0.350000 0.300000 0.300000"
+    assert parse_yolo_line(line, 20, 10) == (4, pytest.approx((3, 2, 6, 3)))
+    rule = {"min_pixels": 20, "min_visible_fraction": 0.15, "min_box_side": 3}
+    assert labelling_decision(100, 200, (0, 0, 10, 10), **rule)[:2] == (True, None)
+    assert labelling_decision(100, 1000, (0, 0, 10, 10), **rule)[0] is False
+    assert labelling_decision(10, 11, (0, 0, 5, 2), **rule)[0] is False
+    assert labelling_decision(0, 50, None, **rule) == (False, "not visible", 0.0)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--classes", "hammer"], "unknown part class 'hammer'; valid classes: screwdriver"),
+        (["--split", "0:0:0"], "positive sum"),
+        (["--split", "4:1"], "three ratios"),
+        (["--num", "0"], "whole number >= 1, got 0"),
+        (["--no-randomize", "fog"], "invalid choice"),
+        (["--shard", "3/2"], "shard '3/2'"),
+        (["--workers", "0"], "workers must be a whole number >= 1"),
+    ],
+)
+def test_bad_arguments_give_clear_errors(args: list[str], message: str, tmp_path: Path, capsys) -> None:
+    argv = ["dataset", "--out", str(tmp_path / "d"), "--num", "4", *args]
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse rejects choices itself (exit 2)
+        code = exc.code
+    assert code == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "d" / "images").exists()
+
+
+def test_folder_with_another_dataset_is_refused_and_untouched(reference: Path, tmp_path: Path) -> None:
+    before = dataset_files(reference)
+    with pytest.raises(ConfigError, match=r"different dataset.*seed: 3 -> 4"):
+        generate_dataset(reference, small_config(seed=4), workers=1, progress=False)
+    with pytest.raises(ConfigError, match="num: 12 -> 13"):
+        generate_dataset(reference, small_config(num=13), workers=1, progress=False)
+    with pytest.raises(ConfigError, match="shard"):
+        generate_dataset(reference, small_config(), workers=1, progress=False, shard=(0, 2))
+    assert dataset_files(reference) == before
+    stranger = tmp_path / "stranger"
+    stranger.mkdir()
+    (stranger / "notes.txt").write_text("mine")
+    with pytest.raises(OutputError, match="not empty"):
+        generate_dataset(stranger, small_config(), workers=1, progress=False)
+    assert sorted(p.name for p in stranger.iterdir()) == ["notes.txt"]
+    with pytest.raises(SceneError, match="unknown part class"):
+        DatasetConfig(num=3, classes=("screwdriver", "wrench"))
+
+
+def test_camera_jitter_stays_within_the_configured_bounds(reference: Path) -> None:
+    from twin.geometry import rotation_angle
+
+    poses = [np.array(json.loads(f.read_text())["T_base_camera"]) for f in sorted((reference / "gt").glob("*.json"))]
+    moves = [np.linalg.norm(T[:3, 3] - poses[0][:3, 3]) for T in poses[1:]]
+    turns = [rotation_angle(T[:3, :3].T @ poses[0][:3, :3]) for T in poses[1:]]
+    assert min(moves) > 0 and max(moves) <= 2 * 0.005 * np.sqrt(3)  # two jitters of <= 5 mm per axis
+    assert max(turns) <= np.deg2rad(2 * 2.0)  # two jitters of <= 2 degrees

@@ -1,0 +1,131 @@
+"""``twin dataset`` (generate or resume), ``twin dataset stats DIR`` and ``twin dataset merge``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from twin.errors import ConfigError
+from twin.scene.catalog import PART_CLASSES
+from twin.scene.randomize import RANDOMIZERS
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+
+
+def _float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+
+
+def cmd_generate(args: argparse.Namespace) -> dict:
+    from twin.data.config import DatasetConfig, parse_shard, parse_split
+    from twin.data.generate import generate_dataset
+    from twin.scene.randomize import RandomizationConfig
+
+    if args.out is None:
+        raise ConfigError("give the output folder with --out DIR")
+    if args.num is None:
+        raise ConfigError("give the number of images with --num N (N >= 1)")
+    randomization = RandomizationConfig(
+        min_parts=min(args.min_parts, args.max_parts), max_parts=args.max_parts, max_distractors=args.max_distractors
+    ).without(args.no_randomize or [])
+    config = DatasetConfig(
+        num=args.num,
+        seed=args.seed,
+        split=parse_split(args.split),
+        classes=tuple(args.classes) if args.classes else PART_CLASSES,
+        views_per_scene=args.views_per_scene,
+        min_visible_fraction=args.min_visible,
+        min_pixels=args.min_pixels,
+        min_box_side=args.min_box_side,
+        depth=args.depth,
+        masks=args.masks,
+        image_format=args.image_format,
+        randomization=randomization,
+    )
+    shard = parse_shard(args.shard) if args.shard else None
+    summary = generate_dataset(args.out, config, workers=args.workers, shard=shard, progress=not args.no_progress)
+    if args.rerun and summary["complete"]:
+        from twin.viz.dataset import log_dataset_sample
+
+        summary["rerun"] = log_dataset_sample(args.out, args.rerun, count=args.rerun_count, seed=args.seed)
+    return summary
+
+
+def cmd_stats(args: argparse.Namespace) -> dict:
+    from twin.data.stats import dataset_stats
+
+    return dataset_stats(args.dir, out=args.out)
+
+
+def cmd_merge(args: argparse.Namespace) -> dict:
+    from twin.data.merge import merge_shards
+
+    return merge_shards(args.shards, args.out)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``twin dataset`` and its ``stats`` and ``merge`` subcommands."""
+    p = subparsers.add_parser(
+        "dataset",
+        help="generate a synthetic detection dataset (YOLO + data.yaml + COCO + poses); stats; merge shards",
+        description="Generate (or resume) a synthetic detection dataset of the simulated cell: randomised scenes "
+        "rendered by MuJoCo, boxes from the renderer's instance segmentation, YOLO labels, data.yaml "
+        "(ultralytics), COCO json and per-image pose ground truth, split train:val:test by seed. Re-running the "
+        "same command resumes; 'twin dataset stats DIR' plots statistics; 'twin dataset merge' joins shards.",
+    )
+    p.add_argument("--out", type=Path, help="output folder (new, empty, or this dataset to resume)")
+    p.add_argument("--num", type=_int, help="number of images (>= 1)")
+    p.add_argument("--seed", type=_int, default=0, help="random seed (default 0)")
+    p.add_argument("--split", default="4:1:1", help="train:val:test ratio (default 4:1:1)")
+    p.add_argument(
+        "--classes", nargs="+", metavar="CLASS", help=f"part classes to use (default all): {', '.join(PART_CLASSES)}"
+    )
+    p.add_argument("--workers", type=_int, help="renderer processes (default: all cores)")
+    p.add_argument("--shard", metavar="I/N", help="make only shard I of N (0-based); merge shards with 'merge'")
+    p.add_argument("--views-per-scene", type=_int, default=4, help="images per settled pile (default 4)")
+    p.add_argument("--max-parts", type=_int, default=15, help="most parts in an image (default 15)")
+    p.add_argument("--min-parts", type=_int, default=1, help="fewest parts in a non-empty image (default 1)")
+    p.add_argument("--max-distractors", type=_int, default=4, help="most distractor objects in an image (default 4)")
+    p.add_argument(
+        "--min-visible", type=_float, default=0.15, help="label instances at least this visible (default 0.15)"
+    )
+    p.add_argument("--min-pixels", type=_int, default=20, help="label instances with at least this many pixels")
+    p.add_argument("--min-box-side", type=_int, default=3, help="label instances whose box sides are >= this [px]")
+    p.add_argument(
+        "--no-randomize",
+        nargs="+",
+        metavar="NAME",
+        choices=RANDOMIZERS,
+        help=f"switch randomisers off: {', '.join(RANDOMIZERS)}",
+    )
+    p.add_argument("--depth", action="store_true", help="also write 16-bit depth PNGs [mm]")
+    p.add_argument(
+        "--image-format", choices=("png", "jpg"), default="png", help="png (lossless, default) or jpg (fast, small)"
+    )
+    p.add_argument("--masks", action="store_true", help="also write 16-bit instance masks (instance index + 1)")
+    p.add_argument("--rerun", type=Path, metavar="FILE", help="log a sample of images with their boxes to an .rrd")
+    p.add_argument("--rerun-count", type=_int, default=16, help="images in the rerun sample (default 16)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the summary here")
+    p.set_defaults(func=cmd_generate)
+    sub = p.add_subparsers(dest="dataset_command", metavar="{stats,merge}")
+
+    s = sub.add_parser("stats", help="class counts, box sizes and centres as JSON and PNG plots")
+    s.add_argument("dir", type=Path, help="dataset folder")
+    s.add_argument("--out", type=Path, help="folder for stats.json and the plots (default DIR/stats)")
+    s.add_argument("--json", type=Path, metavar="FILE", help="also write the summary here")
+    s.set_defaults(func=cmd_stats)
+
+    m = sub.add_parser("merge", help="merge shard folders (--shard I/N runs) into one dataset")
+    m.add_argument("shards", type=Path, nargs="+", help="shard folders of one dataset")
+    m.add_argument("--out", type=Path, required=True, help="merged dataset folder (new or a partial merge)")
+    m.add_argument("--json", type=Path, metavar="FILE", help="also write the summary here")
+    m.set_defaults(func=cmd_merge)

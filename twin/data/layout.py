@@ -1,0 +1,263 @@
+"""The dataset folder: where every file goes, the manifest that names the dataset, per-image writes,
+the scan of finished images (resume), and the final files (data.yaml, coco_{split}.json).
+
+```
+DIR/dataset.json              manifest: settings (identity), shard, counts
+DIR/images/{split}/NNNNNN.png RGB
+DIR/labels/{split}/NNNNNN.txt YOLO: class cx cy w h (normalised), one line per labelled instance
+DIR/depth/{split}/NNNNNN.png  16-bit depth [mm] (with --depth)
+DIR/masks/{split}/NNNNNN.png  16-bit instance masks: instance index + 1 (with --masks)
+DIR/gt/NNNNNN.json            ground truth: K, T_base_camera, every instance (labelled or not)
+DIR/coco_{split}.json         COCO detection annotations of the split
+DIR/data.yaml                 ultralytics: path, train, val, test, nc, names
+```
+An image is finished when its ``gt`` file exists: it is written last, after the image, depth and
+label files, each of which is written to a temporary name and renamed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import json
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from twin.data.config import JPEG_QUALITY, SPLITS, DatasetConfig
+from twin.data.render import RenderedImage
+from twin.errors import ConfigError, OutputError
+from twin.fileio import encode_png, write_bytes_atomic, write_json_atomic
+from twin.scene.catalog import PART_CLASSES
+from twin.scene.snapshot import depth_to_png16
+
+MANIFEST = "dataset.json"
+
+
+def image_name(index: int) -> str:
+    """File stem of image ``index``."""
+    return f"{index:06d}"
+
+
+def image_path(root: Path, split: str, index: int, image_format: str = "png") -> Path:
+    return Path(root) / "images" / split / f"{image_name(index)}.{image_format}"
+
+
+def label_path(root: Path, split: str, index: int) -> Path:
+    return Path(root) / "labels" / split / f"{image_name(index)}.txt"
+
+
+def depth_path(root: Path, split: str, index: int) -> Path:
+    return Path(root) / "depth" / split / f"{image_name(index)}.png"
+
+
+def mask_path(root: Path, split: str, index: int) -> Path:
+    return Path(root) / "masks" / split / f"{image_name(index)}.png"
+
+
+def gt_path(root: Path, index: int) -> Path:
+    return Path(root) / "gt" / f"{image_name(index)}.json"
+
+
+def write_file(path: Path, data: bytes) -> None:
+    """Atomic write that turns an OS failure (full disk, permissions) into an OutputError."""
+    try:
+        write_bytes_atomic(path, data)
+    except OSError as exc:
+        hint = " (disk full)" if exc.errno == errno.ENOSPC else ""
+        raise OutputError(
+            f"cannot write {path}: {exc.strerror}{hint}; finished images are kept, re-run the same command to resume"
+        ) from exc
+
+
+def make_folders(root: Path, depth: bool, masks: bool = False) -> None:
+    kinds = ["images", "labels"] + (["depth"] if depth else []) + (["masks"] if masks else [])
+    try:
+        for kind in kinds:
+            for split in SPLITS:
+                (Path(root) / kind / split).mkdir(parents=True, exist_ok=True)
+        (Path(root) / "gt").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"cannot create the dataset folders in {root}: {exc.strerror}") from exc
+
+
+def encode_image(rgb: np.ndarray, image_format: str) -> bytes:
+    """RGB (H, W, 3) uint8 as PNG or JPEG (quality JPEG_QUALITY) bytes."""
+    if image_format == "png":
+        return encode_png(rgb)
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:
+        raise OutputError(f"JPEG encoding failed for an image of shape {rgb.shape}")
+    return buf.tobytes()
+
+
+def write_image(root: Path, split: str, image: RenderedImage, masks: bool = False, image_format: str = "png") -> None:
+    """Write one image's files; the gt file goes last and marks the image finished."""
+    write_file(image_path(root, split, image.index, image_format), encode_image(image.rgb, image_format))
+    if image.depth is not None:
+        write_file(depth_path(root, split, image.index), encode_png(depth_to_png16(image.depth)))
+    if masks:
+        write_file(mask_path(root, split, image.index), encode_png(image.segmentation.astype(np.uint16)))
+    write_file(label_path(root, split, image.index), "".join(line + "\n" for line in image.yolo_lines).encode())
+    gt = {"image": f"images/{split}/{image_name(image.index)}.{image_format}", "split": split, **image.gt}
+    write_file(gt_path(root, image.index), (json.dumps(gt, indent=1, sort_keys=True) + "\n").encode())
+
+
+def finished_images(root: Path) -> set[int]:
+    """Indices of the images whose gt file exists."""
+    folder = Path(root) / "gt"
+    if not folder.is_dir():
+        return set()
+    return {int(p.stem) for p in folder.glob("[0-9]*.json") if p.stem.isdigit()}
+
+
+def remove_stale_temporaries(root: Path) -> int:
+    """Delete temporary files left by a killed run (``.NAME.*.tmp``); returns how many."""
+    count = 0
+    for p in Path(root).rglob(".*.tmp"):
+        p.unlink(missing_ok=True)
+        count += 1
+    return count
+
+
+# ---- the manifest -----------------------------------------------------------------------------
+
+
+def read_manifest(root: Path) -> dict | None:
+    path = Path(root) / MANIFEST
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise OutputError(f"the dataset manifest {path} is unreadable ({exc}); use another output folder") from exc
+
+
+def differences(a: dict, b: dict, prefix: str = "") -> list[str]:
+    """Keys whose values differ between two nested settings dicts, as 'key: a -> b'."""
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += differences(va, vb, f"{prefix}{key}.")
+        elif va != vb:
+            out.append(f"{prefix}{key}: {va!r} -> {vb!r}")
+    return out
+
+
+def prepare_folder(root: Path, config: DatasetConfig, shard: tuple[int, int] | None) -> None:
+    """Make ``root`` ready for this dataset: new, or holding this very dataset (resume).
+
+    Raises:
+        ConfigError: The folder holds a different dataset (other seed or settings) or another shard.
+        OutputError: The folder holds other files, or cannot be written.
+    """
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise OutputError(f"output path {root} exists and is not a folder; give a folder path")
+    manifest = read_manifest(root)
+    wanted = {"identity": config.identity(), "shard": list(shard) if shard else None}
+    if manifest is None:
+        if root.exists() and any(root.iterdir()):
+            raise OutputError(
+                f"output folder {root} is not empty and holds no dataset manifest ({MANIFEST}); "
+                "choose an empty or new folder so nothing in it is overwritten"
+            )
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise OutputError(f"cannot create output folder {root}: {exc.strerror}") from exc
+        write_json_atomic(root / MANIFEST, {**wanted, "generator": "twin dataset"})
+    else:
+        existing = manifest.get("identity", {})
+        with contextlib.suppress(ConfigError, KeyError, TypeError):  # settings added since: their defaults
+            existing = DatasetConfig.from_identity(existing).identity()
+        diff = differences(existing, wanted["identity"])
+        if diff:
+            raise ConfigError(
+                f"output folder {root} holds a different dataset (settings differ: {'; '.join(diff)}); "
+                "use the same settings to resume it, or choose another folder"
+            )
+        if manifest.get("shard") != wanted["shard"]:
+            raise ConfigError(
+                f"output folder {root} holds shard {manifest.get('shard')} of this dataset, not {wanted['shard']}; "
+                "give the same --shard to resume it, or choose another folder"
+            )
+    make_folders(root, config.depth, config.masks)
+
+
+# ---- final files ------------------------------------------------------------------------------
+
+
+def read_gt(root: Path, index: int) -> dict:
+    path = gt_path(root, index)
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise OutputError(f"ground-truth file {path} is unreadable ({exc}); delete it and resume") from exc
+
+
+def coco_split(root: Path, indices: Iterable[int]) -> dict:
+    """COCO detection dict of the given images: labelled instances only, category id = class id (0-based),
+    bbox [x, y, w, h] of the visible mask, area = visible pixel count."""
+    images, annotations = [], []
+    for index in sorted(indices):
+        gt = read_gt(root, index)
+        images.append({"id": index, "file_name": gt["image"], "width": gt["width"], "height": gt["height"]})
+        for inst in gt["instances"]:
+            if inst["labelled"]:
+                annotations.append(
+                    {
+                        "id": len(annotations) + 1,
+                        "image_id": index,
+                        "category_id": inst["class_id"],
+                        "bbox": inst["bbox_xywh"],
+                        "area": inst["visible_pixels"],
+                        "iscrowd": 0,
+                    }
+                )
+    categories = [{"id": i, "name": name, "supercategory": "part"} for i, name in enumerate(PART_CLASSES)]
+    return {
+        "info": {"description": "twin synthetic sorting-cell dataset"},
+        "images": images,
+        "annotations": annotations,
+        "categories": categories,
+    }
+
+
+def write_final_files(root: Path, splits: Sequence[str]) -> dict[str, int]:
+    """Write coco_{split}.json for every split and data.yaml; returns the image count per split."""
+    root = Path(root)
+    by_split: dict[str, list[int]] = {s: [] for s in SPLITS}
+    for index, split in enumerate(splits):
+        by_split[split].append(index)
+    for split, indices in by_split.items():
+        coco = coco_split(root, indices)
+        write_file(root / f"coco_{split}.json", (json.dumps(coco, separators=(",", ":")) + "\n").encode())
+    data = {
+        "path": str(root.resolve()),
+        "train": "images/train",
+        "val": "images/val",
+        "test": "images/test",
+        "nc": len(PART_CLASSES),
+        "names": dict(enumerate(PART_CLASSES)),
+    }
+    write_file(root / "data.yaml", yaml.safe_dump(data, sort_keys=False).encode())
+    return {s: len(v) for s, v in by_split.items()}
+
+
+def check_complete(root: Path, num: int) -> list[int]:
+    """Indices 0..num-1 that are not finished in ``root``."""
+    done = finished_images(root)
+    return [i for i in range(num) if i not in done]
+
+
+def config_of(root: Path) -> DatasetConfig:
+    """The DatasetConfig a dataset folder was made with (from its manifest)."""
+    manifest = read_manifest(root)
+    if manifest is None:
+        raise ConfigError(f"{root} is not a twin dataset: it has no {MANIFEST}")
+    return DatasetConfig.from_identity(manifest["identity"])
