@@ -32,6 +32,16 @@ _API = {
     "CameraIntrinsics": "twin.camera",
     "Frame": "twin.camera",
     "ArmIK": "twin.control.ik",
+    "Controller": "twin.control.controller",
+    "make_controller": "twin.control.controller",
+    "SimController": "twin.control.sim_backend",
+    "MotionLimits": "twin.control.safety",
+    "JointTrajectory": "twin.control.trajectory",
+    "DatasetConfig": "twin.data.config",
+    "generate_dataset": "twin.data.generate",
+    "MarkerDetector": "twin.calib.aruco",
+    "solve_eye_to_hand": "twin.calib.handeye",
+    "fit_plane": "twin.calib.plane",
     "CellLogger": "twin.viz",
 }
 
