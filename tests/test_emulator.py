@@ -1,0 +1,297 @@
+"""The virtual cabinet: its state machine on the simulated arm, and the link behaviour on raw sockets."""
+
+from __future__ import annotations
+
+import socket
+import time
+
+import numpy as np
+import pytest
+
+import twin  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
+from twin.control.emulator import CabinetConfig, CabinetEmulator, Fault, FaultKind, VirtualCabinet, parse_fault
+from twin.control.protocol.messages import (
+    CabinetState,
+    ClearFault,
+    ErrorCode,
+    Gripper,
+    MoveJoints,
+    Nak,
+    ReadStatus,
+    Stop,
+    StreamWaypoints,
+)
+from twin.control.protocol.transports import SocketTransport
+from twin.control.protocol.twin_cabinet import TwinCabinetProtocol, encode_frame
+from twin.errors import ConfigError
+from twin.sim.cell import SimCell
+
+
+@pytest.fixture(scope="module")
+def cell() -> SimCell:
+    return SimCell.build([])
+
+
+@pytest.fixture
+def cabinet(cell):
+    cell.reset()
+    cabinet = VirtualCabinet(cell)
+    yield cabinet
+    cabinet.unblock_joint()
+
+
+def run(cabinet: VirtualCabinet, seconds: float) -> None:
+    cabinet.step(round(seconds / cabinet.dt))
+
+
+def test_move_reaches_target_and_goes_idle(cabinet):
+    q0 = cabinet.sim.arm_qpos
+    target = q0 + np.array([0.3, -0.2, 0.2, 0.1, -0.1, 0.4])
+    reply = cabinet.handle(MoveJoints(tuple(target), 1.0))
+    assert reply.duration > 0.3
+    assert cabinet.state == CabinetState.MOVING
+    run(cabinet, reply.duration + 0.6)
+    assert cabinet.status().state == CabinetState.IDLE
+    np.testing.assert_allclose(cabinet.sim.arm_qpos, target, atol=2e-3)
+
+
+def test_cabinet_limits_refuse_without_moving(cabinet):
+    q0 = cabinet.sim.arm_qpos
+    bad = q0.copy()
+    bad[2] = 4.0  # the elbow is limited to +-pi
+    assert cabinet.handle(MoveJoints(tuple(bad), 1.0)) == Nak(ErrorCode.JOINT_LIMIT, 2)
+    assert cabinet.handle(MoveJoints(tuple(q0), 50.0)) == Nak(ErrorCode.SPEED_LIMIT, 0)
+    jump = q0 + 0.2  # a stream must start at the current setpoint
+    assert cabinet.handle(StreamWaypoints((0.0,), (tuple(jump),), start=True)) == Nak(ErrorCode.BAD_TRAJECTORY, 3)
+    fast = StreamWaypoints((0.0, 0.008), (tuple(q0), tuple(q0 + 0.1)), start=True)  # 12.5 rad/s
+    assert cabinet.handle(fast).code == ErrorCode.SPEED_LIMIT
+    assert cabinet.handle(Gripper(0.2, 10.0)) == Nak(ErrorCode.GRIPPER_LIMIT, 0)
+    run(cabinet, 0.2)
+    np.testing.assert_allclose(cabinet.sim.arm_qpos, q0, atol=1e-3)
+    assert cabinet.state == CabinetState.IDLE
+
+
+def test_stream_underrun_holds_then_continues(cabinet):
+    q0 = cabinet.sim.arm_qpos
+    t = np.arange(0, 17) * 0.008
+    pts = [tuple(q0 + np.array([0.1, 0, 0, 0, 0, 0]) * k / 16) for k in range(17)]
+    cabinet.handle(StreamWaypoints(tuple(t[:9]), tuple(pts[:9]), start=True))
+    run(cabinet, 0.3)  # the host is late: the setpoint waits at the last waypoint, no jump later
+    assert cabinet.state == CabinetState.MOVING
+    np.testing.assert_allclose(cabinet.q_sp, pts[8], atol=1e-9)
+    cabinet.handle(StreamWaypoints(tuple(t[9:]), tuple(pts[9:]), end=True))
+    run(cabinet, 0.5)
+    assert cabinet.state == CabinetState.IDLE
+    np.testing.assert_allclose(cabinet.sim.arm_qpos, pts[-1], atol=2e-3)
+
+
+def test_stop_brakes_within_the_acceleration_limits(cabinet):
+    q0 = cabinet.sim.arm_qpos
+    cabinet.handle(MoveJoints(tuple(q0 + np.array([2.0, 0, 0, 0, 0, 0])), 3.0))
+    run(cabinet, 0.6)
+    v = cabinet.qd_sp[0]
+    assert v > 1.0
+    cabinet.handle(Stop())
+    run(cabinet, v / cabinet.config.qdd_max[0] + 0.3)
+    assert cabinet.status().state == CabinetState.IDLE
+    travelled = cabinet.sim.arm_qpos[0] - q0[0]
+    assert 0.5 < travelled < 1.9  # stopped short of the 2 rad target
+
+
+def test_stuck_joint_latches_fault_and_refuses_motion(cabinet):
+    q0 = cabinet.sim.arm_qpos
+    cabinet.block_joint(1)
+    cabinet.handle(MoveJoints(tuple(q0 + np.array([0, 0.6, 0, 0, 0, 0])), 1.0))
+    run(cabinet, 0.8)
+    status = cabinet.status()
+    assert status.fault == ErrorCode.JOINT_STUCK and status.fault_detail == 1
+    assert status.state == CabinetState.FAULT
+    assert cabinet.handle(MoveJoints(tuple(q0), 1.0)) == Nak(ErrorCode.FAULT_ACTIVE, ErrorCode.JOINT_STUCK)
+    cabinet.unblock_joint()
+    cabinet.handle(ClearFault())
+    assert cabinet.status().fault == 0
+
+
+def test_parse_fault_and_bad_specs():
+    f = parse_fault("missing-reply:frames=3+5,rate=0.1")
+    assert f.kind is FaultKind.MISSING_REPLY and f.frames == (3, 5) and f.rate == 0.1
+    assert parse_fault("stuck-joint:joint=4,after=0.2").joint == 4
+    with pytest.raises(ConfigError, match="choose one of"):
+        parse_fault("gremlins")
+    with pytest.raises(ConfigError, match="unknown fault setting"):
+        parse_fault("delay:seconds=3")
+    with pytest.raises(ConfigError, match="cannot hit requests"):
+        Fault(FaultKind.DELAY, direction="request")
+    with pytest.raises(ConfigError, match="loopback"):
+        SocketTransport("0.0.0.0", 0)
+
+
+class RawHost:
+    """A minimal host on a raw socket, for link-level checks."""
+
+    def __init__(self, url: str):
+        host, port = url.removeprefix("socket://").split(":")
+        self.sock = socket.create_connection((host, int(port)), timeout=2.0)
+        self.proto = TwinCabinetProtocol()
+        self.decoder = self.proto.new_decoder()
+
+    def send(self, data: bytes) -> None:
+        self.sock.sendall(data)
+
+    def frames(self, n: int, timeout: float = 1.0):
+        out, deadline = [], time.monotonic() + timeout
+        while len(out) < n and time.monotonic() < deadline:
+            self.sock.settimeout(max(0.01, deadline - time.monotonic()))
+            try:
+                data = self.sock.recv(4096)
+            except OSError:  # timeout, or reset by a cabinet that refuses a second host
+                break
+            if not data:
+                break
+            out += self.decoder.feed(data)
+        return out
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+@pytest.fixture
+def emulator(cell):
+    cell.reset()
+    with CabinetEmulator(cell, time_scale=2.0) as emu:
+        yield emu
+
+
+def test_retransmission_is_answered_from_the_cache_not_executed_twice(emulator):
+    host = RawHost(emulator.url)
+    try:
+        q = emulator.snapshot()["q"] + np.array([0.05, 0, 0, 0, 0, 0])
+        frame = host.proto.encode_request(MoveJoints(tuple(q), 1.0), seq=42)
+        host.send(frame)
+        host.send(frame)  # the same sequence number: a retry after a lost reply
+        replies = host.frames(2)
+        assert len(replies) == 2 and replies[0].raw == replies[1].raw
+        assert len(emulator.executed) == 1 and emulator.stats.retransmissions == 1
+    finally:
+        host.close()
+
+
+def test_garbage_before_frames_is_skipped(emulator):
+    host = RawHost(emulator.url)
+    try:
+        frame = host.proto.encode_request(ReadStatus(), seq=1)
+        host.send(b"\x00\xa5\x5a\x01\x07\xff\xff\x13" + bytes(range(200)) + frame)
+        replies = host.frames(1, timeout=2.0)
+        assert len(replies) == 1 and replies[0].seq == 1
+    finally:
+        host.close()
+
+
+def test_version_mismatch_gets_a_nak(emulator):
+    host = RawHost(emulator.url)
+    try:
+        host.send(encode_frame(7, 0x01, version=3))
+        (reply,) = host.frames(1)
+        assert reply.command == 0xFF and reply.payload[1] == ErrorCode.VERSION_MISMATCH and reply.payload[2] == 1
+    finally:
+        host.close()
+
+
+def test_watchdog_stops_the_arm_when_the_host_goes_silent(cell):
+    cell.reset()
+    config = CabinetConfig(watchdog_timeout=0.2)
+    with CabinetEmulator(cell, config=config, time_scale=1.0) as emu:
+        host = RawHost(emu.url)
+        try:
+            q0 = emu.snapshot()["q"]
+            target = q0 + np.array([1.5, 0, 0, 0, 0, 0])
+            host.send(host.proto.encode_request(MoveJoints(tuple(target), 1.0), seq=1))
+            (accepted,) = host.frames(1)
+            deadline = time.monotonic() + 3.0
+            while emu.snapshot()["fault"] != "WATCHDOG" and time.monotonic() < deadline:
+                time.sleep(0.02)
+            tripped = emu.snapshot()
+            assert tripped["fault"] == "WATCHDOG"
+            time.sleep(0.6)  # braking takes at most qd / qdd_max = 0.25 s
+            stopped = emu.snapshot()
+            assert stopped["state"] == "FAULT" and not stopped["moving"]
+            assert abs(stopped["q"][0] - target[0]) > 0.5  # it did not finish the 1.5 s move
+            assert emu.stats.watchdog_trips == 1
+        finally:
+            host.close()
+
+
+def test_second_host_is_refused_while_one_is_connected(emulator):
+    first = RawHost(emulator.url)
+    try:
+        second = RawHost(emulator.url)
+        second.send(second.proto.encode_request(ReadStatus(), seq=1))
+        assert second.frames(1, timeout=0.3) == []
+        second.close()
+        first.send(first.proto.encode_request(ReadStatus(), seq=1))
+        assert len(first.frames(1)) == 1
+    finally:
+        first.close()
+
+
+def _free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _emulator_parser():
+    """The `twin emulator` parser alone (the full CLI also imports the detector and its torch)."""
+    import argparse
+
+    from twin.control import emulator_cli
+
+    parser = argparse.ArgumentParser(prog="twin")
+    emulator_cli.register(parser.add_subparsers(dest="command", required=True))
+    return parser
+
+
+def test_cli_registers_the_emulator_command():
+    from twin.cli import COMMAND_MODULES
+
+    assert "twin.control.emulator_cli" in COMMAND_MODULES
+
+
+def test_cli_emulator_serves_a_host_and_reports(tmp_path):
+    import threading
+
+    from twin.control.serial_backend import SerialController
+
+    port = _free_port()
+    argv = ["emulator", "--port", str(port), "--duration", "1.5", "--fault", "corrupt-crc:frames=2"]
+    args = _emulator_parser().parse_args(argv)
+    result: list[dict] = []
+    thread = threading.Thread(target=lambda: result.append(args.func(args)), daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20.0  # building the cell takes a moment on a busy machine
+    q = None
+    while q is None and time.monotonic() < deadline:
+        try:
+            with SerialController(f"socket://127.0.0.1:{port}") as ctrl:
+                q = ctrl.read_joints()
+        except Exception:
+            time.sleep(0.1)
+    thread.join(timeout=30.0)
+    np.testing.assert_allclose(q, [-np.pi / 2, -np.pi / 2, np.pi / 2, -np.pi / 2, -np.pi / 2, 0.0], atol=1e-3)
+    (summary,) = result
+    assert summary["sessions"] >= 1 and summary["faults_injected"] == {"corrupt-crc": 1}
+    assert summary["url"] == f"socket://127.0.0.1:{port}"
+    assert summary["final"]["state"] == "IDLE"
+
+
+def test_cli_emulator_bad_flags(capsys):
+    parser = _emulator_parser()
+    with pytest.raises(SystemExit) as exc:
+        parser.parse_args(["emulator", "--fault", "gremlins"])
+    assert exc.value.code == 2
+    assert "unknown fault 'gremlins'" in capsys.readouterr().err
+    args = parser.parse_args(["emulator", "--watchdog", "-1"])
+    with pytest.raises(ConfigError, match="--watchdog must be >= 0"):
+        args.func(args)

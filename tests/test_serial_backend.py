@@ -1,0 +1,387 @@
+"""The serial backend end to end against the emulator, over socket:// and a pty, with every fault."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import twin  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
+from twin.control.controller import BACKENDS, backend_class, make_controller
+from twin.control.emulator import CabinetConfig, CabinetEmulator, Fault, FaultKind, VirtualCabinet
+from twin.control.protocol.messages import Gripper as GripperRequest
+from twin.control.protocol.messages import StreamWaypoints
+from twin.control.serial_backend import SerialController
+from twin.control.session_log import SessionLog, load_session, replay_into
+from twin.control.sim_backend import SimController
+from twin.errors import CabinetFaultError, ConfigError, ProtocolError, SafetyLimitError, SerialLinkError
+from twin.sim.camera import SimCamera
+from twin.sim.cell import SimCell
+
+READY = np.array([-np.pi, -1.2, 1.5, -1.9, -np.pi / 2, 0.0])
+PICK = READY + np.array([0.0, 0.15, 0.1, -0.25, 0.0, 0.0])
+PLACE = READY + np.array([0.6, 0.0, 0.0, 0.0, 0.0, 0.0])
+TIME_SCALE = 3.0
+#: CI machines are shared and busy: outside the watchdog and fault tests, the watchdog and the reply
+#: allowance leave room for scheduling stalls of a few hundred milliseconds.
+CALM = CabinetConfig(watchdog_timeout=2.0)
+HOST_ALLOWANCE = 0.2
+
+
+def emulator(**settings) -> CabinetEmulator:
+    """An emulator on a fresh cell (calm watchdog, TIME_SCALE unless given)."""
+    settings.setdefault("config", CALM)
+    settings.setdefault("time_scale", TIME_SCALE)
+    return CabinetEmulator(SimCell.build([]), **settings)
+
+
+def host(url: str, **settings) -> SerialController:
+    """A serial controller for ``url`` with the CI reply allowance unless given."""
+    settings.setdefault("allowance", HOST_ALLOWANCE)
+    return SerialController(url, **settings)
+
+
+def sorting_motion(ctrl) -> None:
+    """Home -> above the part -> down -> grip -> up -> over the bin -> release -> home."""
+    ctrl.open_gripper()
+    for target in (READY, PICK):
+        ctrl.move_joints(target)
+        assert ctrl.wait_until_reached(20.0)
+    ctrl.close_gripper(20.0)
+    assert ctrl.wait_until_reached(20.0)
+    for target in (READY, PLACE):
+        ctrl.move_joints(target)
+        assert ctrl.wait_until_reached(20.0)
+    ctrl.open_gripper(0.06)
+    assert ctrl.wait_until_reached(20.0)
+    ctrl.home()
+    assert ctrl.wait_until_reached(20.0)
+
+
+@pytest.fixture(scope="module")
+def sim_final_state():
+    with SimController(SimCell.build([])) as sim:
+        sorting_motion(sim)
+        return sim.read_joints(), sim.read_gripper()
+
+
+def test_registry_maps_serial_to_this_backend():
+    assert BACKENDS["serial"] == "twin.control.serial_backend:SerialController"
+    assert backend_class("serial") is SerialController
+    # what `--backend serial --port URL` gives: settings by keyword, validated by the registry
+    with (
+        emulator() as emu,
+        make_controller("serial", port=emu.url, baudrate=115200, protocol="twin") as ctrl,
+    ):
+        np.testing.assert_allclose(ctrl.read_joints(), ctrl.limits.home, atol=1e-3)
+    with pytest.raises(ConfigError, match="unknown setting.*baud"):
+        make_controller("serial", port="/dev/ttyUSB0", baud=9600)
+    with pytest.raises(ConfigError, match="unknown protocol 'modbus'"):
+        make_controller("serial", protocol="modbus")
+    with pytest.raises(ConfigError, match="retries must be"):
+        make_controller("serial", retries=-1)
+
+
+@pytest.mark.parametrize("transport", ["socket", "pty"])
+def test_sorting_motion_matches_the_simulated_backend(transport, sim_final_state):
+    q_sim, grip_sim = sim_final_state
+    with emulator(transport=transport) as emu:
+        with host(emu.url) as ctrl:
+            sorting_motion(ctrl)
+            q, grip = ctrl.read_joints(), ctrl.read_gripper()
+            assert ctrl.status().errors == ()
+        np.testing.assert_allclose(q, q_sim, atol=2e-3)
+        np.testing.assert_allclose(q, ctrl.limits.home, atol=2e-3)
+        assert abs(grip - grip_sim) < 1e-3
+        seqs = [c.seq for c in emu.executed]
+        assert len(emu.executed) > 20 and emu.stats.naks == 0
+        # stop-and-wait with 8-bit sequence numbers: consecutive executed commands never share one
+        assert all(a != b for a, b in zip(seqs, seqs[1:], strict=False))
+
+
+def _two_moves(ctrl):
+    q0 = ctrl.read_joints()
+    sent = []
+    for target in (q0 + np.array([0.25, -0.1, 0.1, 0.0, 0.1, 0.2]), q0):
+        sent.append(ctrl.move_joints(target))
+        assert ctrl.wait_until_reached(20.0)
+    ctrl.close_gripper(10.0)
+    assert ctrl.wait_until_reached(20.0)
+    return sent
+
+
+def _executed_points(emu):
+    batches = [c.request for c in emu.executed if isinstance(c.request, StreamWaypoints)]
+    return np.array([p for b in batches for p in b.points]), batches
+
+
+# Rates of 15 %: every run sees dozens of faults; six tries fail together with odds of ~1e-5 per request.
+FAULTS = [
+    Fault(FaultKind.DROP_BYTES, rate=0.15),
+    Fault(FaultKind.GARBAGE, rate=0.15),
+    Fault(FaultKind.CORRUPT_CRC, rate=0.15),
+    Fault(FaultKind.DELAY, rate=0.15, delay=0.08),
+    Fault(FaultKind.MISSING_REPLY, rate=0.15),
+    Fault(FaultKind.SPLIT_WRITES, rate=0.5),
+    Fault(FaultKind.DROP_BYTES, rate=0.15, direction="request"),
+    Fault(FaultKind.GARBAGE, rate=0.15, direction="request"),
+    Fault(FaultKind.CORRUPT_CRC, rate=0.15, direction="request"),
+]
+
+
+@pytest.mark.parametrize("fault", FAULTS, ids=lambda f: f"{f.kind.value}-{f.direction}")
+def test_link_faults_are_retried_never_duplicated_or_corrupted(fault):
+    with emulator(faults=[fault], seed=1) as emu:
+        with host(emu.url, retries=8, allowance=0.04) as ctrl:
+            sent = _two_moves(ctrl)
+            stats = ctrl.link.stats
+        assert emu.stats.faults_injected.get(fault.kind.value, 0) > 0
+        if fault.kind is not FaultKind.SPLIT_WRITES and fault.kind is not FaultKind.GARBAGE:
+            assert stats.retries > 0
+        # exactly the sampled trajectories were executed: no lost, repeated or altered waypoint
+        points, batches = _executed_points(emu)
+        expected = np.vstack([s.trajectory.positions for s in sent])
+        assert points.shape == expected.shape
+        np.testing.assert_allclose(points, expected, atol=1e-6)
+        assert sum(b.start for b in batches) == 2 and sum(b.end for b in batches) == 2
+        np.testing.assert_allclose(emu.snapshot()["q"], sent[-1].target, atol=2e-3)
+
+
+def test_stuck_joint_gives_a_clear_cabinet_fault():
+    fault = Fault(FaultKind.STUCK_JOINT, joint=0, after=0.15)
+    with emulator(faults=[fault]) as emu:
+        with host(emu.url) as ctrl:
+            ctrl.move_joints(READY)
+            with pytest.raises(CabinetFaultError, match=r"JOINT_STUCK \(joint 0\)"):
+                ctrl.wait_until_reached(20.0)
+            assert any("JOINT_STUCK" in e for e in ctrl.status().errors)
+            with pytest.raises(CabinetFaultError, match="FAULT_ACTIVE"):
+                ctrl.move_joints(ctrl.read_joints())
+        snap = emu.snapshot()
+        assert snap["fault"] == "JOINT_STUCK" and not snap["moving"]
+
+
+def test_disconnect_mid_motion_stops_the_arm_and_says_what_happened():
+    fault = Fault(FaultKind.DISCONNECT, after=0.3)
+    with emulator(faults=[fault]) as emu:
+        ctrl = host(emu.url)
+        ctrl.connect()
+        try:
+            ctrl.move_joints(READY)
+            with pytest.raises(SerialLinkError, match="lost the connection.*check the cable"):
+                ctrl.wait_until_reached(20.0)
+        finally:
+            ctrl.disconnect()
+        deadline = time.monotonic() + 3.0
+        while emu.snapshot()["moving"] and time.monotonic() < deadline:
+            time.sleep(0.02)
+        snap = emu.snapshot()
+        assert snap["fault"] == "HOST_DISCONNECTED" and not snap["moving"]
+        assert np.abs(snap["q"] - READY).max() > 0.1  # it did not run on to the target
+        # a new host clears the session fault on connect and the arm holds still
+        with host(emu.url) as again:
+            assert any("HOST_DISCONNECTED" in e for e in again.cleared_on_connect)
+            np.testing.assert_allclose(again.read_joints(), snap["q"], atol=2e-3)
+
+
+def test_disconnect_on_a_pty_is_a_clear_error():
+    fault = Fault(FaultKind.DISCONNECT, after=0.3)
+    with emulator(transport="pty", faults=[fault]) as emu:
+        ctrl = host(emu.url)
+        ctrl.connect()
+        try:
+            ctrl.move_joints(READY)
+            with pytest.raises(SerialLinkError, match="lost the connection|no reply"):
+                ctrl.wait_until_reached(20.0)
+        finally:
+            ctrl.disconnect()
+        deadline = time.monotonic() + 3.0
+        while emu.snapshot()["moving"] and time.monotonic() < deadline:
+            time.sleep(0.02)
+        snap = emu.snapshot()
+        assert snap["fault"] == "HOST_DISCONNECTED" and not snap["moving"]
+
+
+def test_watchdog_stops_the_arm_when_the_host_process_goes_silent():
+    config = CabinetConfig(watchdog_timeout=0.3)
+    with emulator(config=config, time_scale=1.0) as emu:
+        ctrl = host(emu.url)
+        ctrl.connect()
+        try:
+            ctrl.move_joints(READY)  # 1.25 s of motion; the host streams 192 waypoints (1.5 s) ahead at most
+            ctrl._pump_stop.set()  # the host freezes: no more waypoints, no heartbeats
+            ctrl._pump.join(timeout=2.0)
+            deadline = time.monotonic() + 4.0
+            while emu.snapshot()["fault"] != "WATCHDOG" and time.monotonic() < deadline:
+                time.sleep(0.02)
+            time.sleep(0.5)
+            snap = emu.snapshot()
+            assert snap["fault"] == "WATCHDOG" and not snap["moving"]
+            assert np.abs(snap["q"] - READY).max() > 0.1
+            assert emu.stats.watchdog_trips == 1
+        finally:
+            ctrl._pump_stop.set()
+            ctrl.disconnect()
+
+
+def test_mycobot_protocol_through_the_emulator():
+    with emulator(protocol="mycobot") as emu:
+        with host(emu.url, protocol="mycobot") as ctrl:
+            assert ctrl.version.name.startswith("myCobot")
+            ctrl.move_joints(READY)
+            assert ctrl.wait_until_reached(20.0, tolerance=2e-3)
+            np.testing.assert_allclose(ctrl.read_joints(), READY, atol=2e-3)
+            ctrl.open_gripper(0.045)
+            assert ctrl.wait_until_reached(20.0, tolerance=2e-3)
+            assert abs(ctrl.read_gripper() - 0.045) < 1e-3
+        # myCobot has no ACKs and no retries: each command went over once and was executed once
+        assert [type(c.request).__name__ for c in emu.executed] == ["MoveJoints", "Gripper"]
+        assert all(c.seq is None for c in emu.executed)
+
+
+def test_safety_layer_refuses_before_anything_goes_on_the_wire():
+    with emulator(time_scale=TIME_SCALE) as emu, host(emu.url) as ctrl:
+        out_before = ctrl.link.stats.bytes_out
+        bad = READY.copy()
+        bad[2] = 3.5
+        with pytest.raises(SafetyLimitError):
+            ctrl.move_joints(bad)
+        with pytest.raises(SafetyLimitError):
+            ctrl.close_gripper(500.0)
+        assert emu.executed == []
+        # only the motion check's status/joint reads went out, no motion command
+        assert ctrl.link.stats.bytes_out - out_before < 200
+
+
+# ---- clear errors -------------------------------------------------------------------------------
+
+
+def test_missing_port():
+    with pytest.raises(SerialLinkError, match="does not exist.*ls /dev/ttyUSB"):
+        SerialController("/dev/ttyDOESNOTEXIST0").connect()
+
+
+def test_nothing_listening():
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    with pytest.raises(SerialLinkError, match="nothing listens.*twin emulator"):
+        SerialController(f"socket://127.0.0.1:{port}").connect()
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root ignores file permissions")
+def test_permission_denied(tmp_path):
+    path = tmp_path / "ttyFAKE"
+    path.write_bytes(b"")
+    path.chmod(0)
+    with pytest.raises(SerialLinkError, match="permission denied.*dialout"):
+        SerialController(str(path)).connect()
+
+
+@pytest.mark.parametrize("transport", ["pty", "socket"])
+def test_busy_port_then_free_again(transport):
+    with emulator(transport=transport) as emu:
+        with host(emu.url), pytest.raises(SerialLinkError, match="busy"):
+            host(emu.url).connect()
+        # once the first host has let go, the next one gets the port
+        with host(emu.url) as ctrl:
+            np.testing.assert_allclose(ctrl.read_joints(), ctrl.limits.home, atol=1e-3)
+
+
+def test_no_reply():
+    with emulator(faults=[Fault(FaultKind.MISSING_REPLY, rate=1.0)]) as emu:
+        ctrl = host(emu.url, retries=2)
+        with pytest.raises(SerialLinkError, match="after 3 tries.*nothing came back"):
+            ctrl.connect()
+        assert not ctrl.is_connected
+
+
+def test_wrong_baud_rate_is_named():
+    with (
+        emulator(faults=[Fault(FaultKind.WRONG_BAUD)]) as emu,
+        pytest.raises(SerialLinkError, match=r"no valid reply.*check the baud rate \(115200\)"),
+    ):
+        host(emu.url, retries=1).connect()
+
+
+def test_other_protocol_version_is_named():
+    with emulator() as emu:
+        from twin.control.protocol import twin_cabinet
+
+        original = emu.protocol.encode_reply
+
+        def version_two(reply, request, frame):
+            out = original(reply, request, frame)
+            body = bytes([2]) + out[3:-2]
+            return out[:2] + body + twin_cabinet.crc16_modbus(body).to_bytes(2, "little")
+
+        emu.protocol.encode_reply = version_two
+        with pytest.raises(ProtocolError, match="version 2.*update the cabinet firmware"):
+            host(emu.url).connect()
+
+
+def test_pump_threads_and_ports_are_closed_after_disconnect():
+    before = threading.active_count()
+    with emulator() as emu:
+        with host(emu.url) as ctrl:
+            assert ctrl._pump.is_alive()
+        assert ctrl.link is None
+    time.sleep(0.05)
+    assert threading.active_count() <= before
+
+
+def test_session_is_recorded_and_replays_into_the_twin(tmp_path):
+    log = SessionLog(meta={"protocol": "twin", "port": "emulator"})
+    with emulator(time_scale=TIME_SCALE) as emu:
+        with host(emu.url, session_log=log) as ctrl:
+            ctrl.move_joints(READY)
+            assert ctrl.wait_until_reached(20.0)
+            ctrl.close_gripper(15.0)
+            assert ctrl.wait_until_reached(20.0)
+        final = emu.snapshot()
+    with SimCamera(SimCell.build([])) as cam:
+        frame = cam.capture()
+    log.frame(frame)
+    path = log.save(tmp_path / "run.npz")
+
+    session = load_session(path)
+    assert session.meta == {"protocol": "twin", "port": "emulator"}
+    assert session.stream("host->cabinet") == b"".join(c[2] for c in log.wire_chunks if c[1] == 0)
+    requests = session.requests()
+    assert sum(isinstance(r, StreamWaypoints) for r in requests) >= 10
+    assert sum(isinstance(r, GripperRequest) for r in requests) == 1
+    np.testing.assert_array_equal(session.frames[0].rgb, frame.rgb)
+    np.testing.assert_array_equal(session.frames[0].depth, frame.depth)
+    np.testing.assert_allclose(session.frames[0].intrinsics.K, frame.intrinsics.K)
+
+    twin_cabinet = VirtualCabinet(SimCell.build([]))
+    assert replay_into(session, twin_cabinet, settle=1.0) == len(requests)
+    np.testing.assert_allclose(twin_cabinet.sim.arm_qpos, final["q"], atol=2e-3)
+    assert abs(twin_cabinet.gripper_width() - final["gripper_width"]) < 1e-3
+
+
+def test_unreadable_session_file_is_a_clear_error(tmp_path):
+    bad = tmp_path / "junk.npz"
+    bad.write_bytes(b"not a session")
+    with pytest.raises(ConfigError, match="not a readable twin session file"):
+        load_session(bad)
+
+
+def test_stop_mid_motion_brakes_short_of_the_target():
+    with emulator(time_scale=TIME_SCALE) as emu, host(emu.url) as ctrl:
+        ctrl.move_joints(READY)
+        time.sleep(0.15)  # 0.45 s of cabinet time into the 1.25 s move
+        ctrl.stop()
+        assert ctrl.wait_until_reached(20.0, tolerance=np.inf)
+        assert not ctrl.status().moving
+        q = ctrl.read_joints()
+        assert np.abs(q - READY).max() > 0.2
+        assert emu.snapshot()["fault"] == "NONE"
+        # after the stop the arm takes new commands again
+        ctrl.move_joints(READY)
+        assert ctrl.wait_until_reached(20.0)
