@@ -82,7 +82,13 @@ def cmd_scene(args: argparse.Namespace) -> dict:
 
 #: Modules that add subcommands: each has ``register(subparsers)`` that adds its parsers and sets
 #: ``func`` (called with the parsed args; returns a JSON-ready summary dict) as a default.
-COMMAND_MODULES: tuple[str, ...] = ("twin.calib.cli", "twin.data.cli", "twin.detect.cli")
+COMMAND_MODULES: tuple[str, ...] = (
+    "twin.calib.cli",
+    "twin.data.cli",
+    "twin.detect.cli",
+    "twin.control.emulator_cli",
+    "twin.control.motion_cli",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,260 @@
+"""The paper's detector ablation and the CPU inference paths, measured on this machine.
+
+Part ``ablation``: baseline YOLOv5s, +CBAM, +EIoU, +CBAM+EIoU (YOLOv5s-I) trained with the same recipe, seed and
+data on a budget set by flags (2 CPU cores cannot train the paper's 300 epochs at 640), then evaluated on the
+test split: P, R, mAP@0.5, mAP@0.5:0.95, COCO small-object AP, params, GFLOPs (640), eager FPS (640, batch 1,
+with pre/post-processing) and training time.
+
+Part ``fps``: one checkpoint (default the shipped YOLOv5s-I) on the 640x480 test images, batch 1 including
+pre- and post-processing: eager fp32, BN-fused + channels-last, ONNX Runtime, BN-fused + bf16 autocast, at 640
+and at the checkpoint's own size; the paths are timed round-robin (a shared machine's load hits all alike),
+medians and ratios to eager within the same run, and each path's mAP on a test subset at the checkpoint's size
+(where its accuracy is meaningful) to show what a faster path loses.
+
+Run: ``python benchmarks/bench_detector.py --data runs/data/data.yaml [--part ablation|fps|both]
+[--train-images 200 --epochs 2 --imgsz 192] [--no-record]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import record  # noqa: E402
+
+from twin.detect.checkpoint import load_model  # noqa: E402
+from twin.detect.cli import SHIPPED_WEIGHTS  # noqa: E402
+from twin.detect.data import DetectionDataset, load_data_yaml, read_image  # noqa: E402
+from twin.detect.evaluate import evaluate  # noqa: E402
+from twin.detect.model import count_parameters, gflops  # noqa: E402
+from twin.detect.train import TrainConfig, train  # noqa: E402
+
+VARIANTS = {
+    "baseline": {"cbam": False, "box_loss": "ciou"},
+    "+CBAM": {"cbam": True, "box_loss": "ciou"},
+    "+EIoU": {"cbam": False, "box_loss": "eiou"},
+    "+CBAM+EIoU": {"cbam": True, "box_loss": "eiou"},
+}
+
+
+def _fps(detector, images: list, repeats: int) -> float:
+    """Median seconds of ``detector.detect`` per image (batch 1, pre + model + NMS)."""
+    detector.detect(images[0])
+    times = []
+    for k in range(repeats):
+        im = images[k % len(images)]
+        t = time.perf_counter()
+        detector.detect(im)
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def _map_of(detector, dataset: DetectionDataset, names) -> float:
+    """mAP@0.5:0.95 of a detector object (conf 0.001, IoU 0.6) via the evaluation code on its raw outputs."""
+
+    class _Wrap:
+        training = False
+
+        def eval(self):
+            return self
+
+        def train(self, mode=True):
+            return self
+
+        def __call__(self, x):
+            return detector.forward(x.numpy())
+
+    return evaluate(_Wrap(), dataset, names, batch_size=1).map
+
+
+def run_ablation(args) -> dict:
+    from twin.detect.infer import Detector
+
+    spec = load_data_yaml(args.data)
+    test = DetectionDataset(spec, "test", args.imgsz, limit=args.test_images)
+    fps_images = [read_image(p) for p in test.paths[:5]]
+    rows = {}
+    root = Path(args.out or tempfile.mkdtemp(prefix="bench_detector_"))
+    for name in args.variants:
+        out = root / name.replace("+", "plus_")
+        cfg = TrainConfig(
+            data=str(args.data),
+            out=str(out),
+            scale="s",
+            imgsz=args.imgsz,
+            epochs=args.epochs,
+            batch=8,
+            nbs=8,
+            seed=args.seed,
+            limit_train=args.train_images,
+            limit_val=args.val_images,
+            eval_every=args.epochs,
+            warmup_epochs=min(1.0, args.epochs / 2),
+            ema_decay=0.99,
+            ema_tau=50.0,
+            bf16=args.bf16,
+            **VARIANTS[name],
+        )
+        t0 = time.perf_counter()
+        summary = train(cfg, progress=False, log=lambda line: None)
+        train_s = time.perf_counter() - t0
+        model, _ = load_model(summary["best"] or summary["last"])
+        params = count_parameters(model)
+        flops = gflops(model, 640)
+        res = evaluate(model, test, spec.names)
+        det = Detector(model, spec.names, 640)
+        sec = _fps(det, fps_images, args.fps_repeats)
+        rows[name] = {
+            "precision": round(res.precision, 4),
+            "recall": round(res.recall, 4),
+            "map50": round(res.map50, 4),
+            "map50_95": round(res.map, 4),
+            "ap_small": round(res.coco["ap_small"], 4),
+            "params": params,
+            "gflops_640": round(flops, 2),
+            "fps_640": round(1 / sec, 2),
+            "train_s": round(train_s, 1),
+        }
+        print(json.dumps({name: rows[name]}), flush=True)
+    return {
+        "budget": {
+            "train_images": args.train_images,
+            "epochs": args.epochs,
+            "imgsz": args.imgsz,
+            "seed": args.seed,
+            "test_images": len(test),
+            "bf16": args.bf16,
+        },
+        "variants": rows,
+    }
+
+
+def _interleaved_seconds(detectors: dict, images: list, repeats: int) -> dict[str, float]:
+    """Median seconds per image of each detector, timed round-robin so a changing load hits all alike."""
+    for det in detectors.values():
+        det.detect(images[0])  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in detectors}
+    for k in range(repeats):
+        im = images[k % len(images)]
+        for name, det in detectors.items():
+            t = time.perf_counter()
+            det.detect(im)
+            times[name].append(time.perf_counter() - t)
+    return {name: statistics.median(v) for name, v in times.items()}
+
+
+def run_fps(args) -> dict:
+    from twin.detect.export import OnnxDetector, export_onnx
+    from twin.detect.infer import Detector
+
+    spec = load_data_yaml(args.data)
+    weights = Path(args.weights)
+    model_cfg = load_model(weights)[0].config
+    native = model_cfg.imgsz
+    test = DetectionDataset(spec, "test", native, limit=args.map_images)
+    images = [read_image(p) for p in test.paths[:10]]
+    onnx_path = Path(tempfile.mkdtemp(prefix="bench_onnx_")) / "model.onnx"
+    export_onnx(weights, onnx_path, imgsz=640)
+
+    def make(size: int) -> dict:
+        return {
+            "eager_fp32": Detector(load_model(weights)[0], model_cfg.names, size, fuse=False),
+            "fused_channels_last": Detector(load_model(weights)[0], model_cfg.names, size, channels_last=True),
+            "onnxruntime": OnnxDetector(onnx_path, imgsz=size),
+            "fused_bf16": Detector(load_model(weights)[0], model_cfg.names, size, bf16=True),
+        }
+
+    at640 = _interleaved_seconds(make(640), images, args.fps_repeats)
+    native_dets = make(native)
+    at_native = _interleaved_seconds(native_dets, images, args.fps_repeats)
+    out = {}
+    for name in at640:
+        m = _map_of(native_dets[name], test, spec.names) if args.map_images else None
+        out[name] = {
+            "ms_640": round(at640[name] * 1000, 1),
+            "fps_640": round(1 / at640[name], 2),
+            "speedup_vs_eager_640": round(at640["eager_fp32"] / at640[name], 2),
+            f"fps_{native}": round(1 / at_native[name], 2),
+            f"map50_95_at_{native}": None if m is None else round(m, 4),
+        }
+        print(json.dumps({name: out[name]}), flush=True)
+    return {
+        "weights": str(weights),
+        "model": model_cfg.label,
+        "native_imgsz": native,
+        "image": "640x480 test images, letterboxed to 640x480 (640) or the native size",
+        "map_images": args.map_images,
+        "repeats": args.fps_repeats,
+        "paths": out,
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, required=True, help="data.yaml made by twin dataset")
+    p.add_argument("--part", choices=("ablation", "fps", "both"), default="both")
+    p.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    p.add_argument("--train-images", type=int, default=200, help="training budget: images per epoch")
+    p.add_argument("--epochs", type=int, default=2, help="training budget: epochs")
+    p.add_argument("--imgsz", type=int, default=192, help="training / evaluation size for the ablation [px]")
+    p.add_argument("--val-images", type=int, default=40)
+    p.add_argument("--test-images", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast training")
+    p.add_argument("--out", type=Path, help="keep the ablation runs here (default: a temporary folder)")
+    p.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help="checkpoint for the FPS part")
+    p.add_argument("--fps-repeats", type=int, default=15)
+    p.add_argument("--map-images", type=int, default=60, help="test images for each path's mAP (0 = skip)")
+    p.add_argument("--no-record", action="store_true", help="print JSON only, no RESULTS.md row")
+    args = p.parse_args()
+    import torch
+
+    threads = torch.get_num_threads()
+    if args.part in ("ablation", "both"):
+        res = run_ablation(args)
+        res["torch_threads"] = threads
+        b = res["budget"]
+        cells = "; ".join(
+            f"{k}: mAP50 {v['map50']:.3f}, mAP50-95 {v['map50_95']:.3f}, P {v['precision']:.3f}, "
+            f"APs {v['ap_small']:.3f}, {v['params']} params, {v['gflops_640']} GFLOPs, "
+            f"{v['fps_640']} FPS, train {v['train_s']:.0f} s"
+            for k, v in res["variants"].items()
+        )
+        summary = (
+            f"ablation, budget {b['train_images']} imgs x {b['epochs']} ep at {b['imgsz']} px, seed {b['seed']}, "
+            f"{b['test_images']} test imgs: {cells}"
+        )
+        if args.no_record:
+            print(json.dumps(res, indent=2))
+        else:
+            record("bench_detector_ablation", res, summary)
+    if args.part in ("fps", "both"):
+        res = run_fps(args)
+        res["torch_threads"] = threads
+        n = res["native_imgsz"]
+        cells = "; ".join(
+            f"{k} {v['fps_640']} FPS at 640 (x{v['speedup_vs_eager_640']}), {v[f'fps_{n}']} FPS at {n}, "
+            f"mAP50-95 {v[f'map50_95_at_{n}']}"
+            for k, v in res["paths"].items()
+        )
+        summary = (
+            f"{res['model']} batch 1 incl. pre/post, {threads} threads, interleaved medians of "
+            f"{res['repeats']}, mAP on {res['map_images']} test imgs: {cells}"
+        )
+        if args.no_record:
+            print(json.dumps(res, indent=2))
+        else:
+            record("bench_detector_fps", res, summary)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,240 @@
+"""Training, checkpoints, resume, inference, ONNX and the CLI on a tiny model and a toy shapes dataset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from twin.cli import main
+from twin.detect.augment import AugmentConfig
+from twin.detect.checkpoint import export_fp16, load_model, read_checkpoint
+from twin.detect.data import DetectionDataset, load_data_yaml, read_image
+from twin.detect.evaluate import evaluate
+from twin.detect.export import OnnxDetector, export_onnx
+from twin.detect.infer import Detector
+from twin.detect.shapes import make_shapes_dataset
+from twin.detect.train import TrainConfig, resolve_device, train
+from twin.errors import CheckpointError, ConfigError
+
+NO_AUG = AugmentConfig(hsv_h=0, hsv_s=0, hsv_v=0, translate=0, scale=0, fliplr=0, mosaic=0)
+
+
+def _tiny(data: Path, out: Path, **kw) -> TrainConfig:
+    settings = dict(
+        data=str(data),
+        out=str(out),
+        scale="n",
+        width=0.125,
+        imgsz=96,
+        epochs=2,
+        batch=4,
+        nbs=4,
+        lr0=0.01,
+        warmup_epochs=0,
+        ema_decay=0.9,
+        ema_tau=5,
+        seed=0,
+    )
+    settings.update(kw)
+    return TrainConfig(**settings)
+
+
+@pytest.fixture(scope="module")
+def shapes(tmp_path_factory) -> Path:
+    """8 training images of 128 x 96 px, validated on the same images (an overfitting check)."""
+    root = tmp_path_factory.mktemp("shapes")
+    data = make_shapes_dataset(root, n_train=8, n_val=0, n_test=0, size=(128, 96), seed=0)
+    doc = yaml.safe_load(data.read_text())
+    doc["val"] = "images/train"
+    doc["test"] = "images/train"
+    data.write_text(yaml.safe_dump(doc))
+    return data
+
+
+@pytest.fixture(scope="module")
+def overfit(shapes: Path, tmp_path_factory) -> dict:
+    out = tmp_path_factory.mktemp("run") / "overfit"
+    # 8 images / batch 4 x 60 epochs = 120 Adam steps (about 60 were too few to learn objectness)
+    cfg = _tiny(shapes, out, imgsz=128, epochs=60, eval_every=60, aug=NO_AUG)
+    return train(cfg, progress=False, log=lambda line: None)
+
+
+def test_tiny_model_overfits_few_images(overfit: dict) -> None:
+    assert overfit["final_val"]["map50"] > 0.9
+    assert Path(overfit["best"]).is_file()
+    out = Path(overfit["out"])
+    for name in ("results.csv", "results.png", "pr_curve.png", "confusion_matrix.png"):
+        assert (out / name).stat().st_size > 0
+    assert len((out / "results.csv").read_text().splitlines()) == 61  # header + one row per epoch
+
+
+def test_checkpoint_round_trip_and_fp16(overfit: dict, shapes: Path, tmp_path: Path) -> None:
+    model, state = load_model(overfit["best"])
+    assert model.config.names == ("square", "disc", "triangle") and model.config.imgsz == 128
+    x = torch.rand(1, 3, 128, 128, generator=torch.Generator().manual_seed(0))
+    ema = state["ema"]
+    again, _ = load_model(overfit["best"])
+    with torch.no_grad():
+        torch.testing.assert_close(model(x), again(x))
+    assert all(torch.equal(v.float(), again.state_dict()[k].float()) for k, v in ema.items())
+    slim = tmp_path / "slim.pt"
+    export_fp16(overfit["best"], slim, extra={"note": "test"})
+    assert slim.stat().st_size < Path(overfit["best"]).stat().st_size / 3
+    half, slim_state = load_model(slim)
+    assert slim_state["note"] == "test" and "optimizer" not in slim_state
+    spec = load_data_yaml(shapes)
+    ds = DetectionDataset(spec, "val", 128)
+    full_map = evaluate(model, ds, spec.names).map50
+    half_map = evaluate(half, ds, spec.names).map50
+    assert abs(full_map - half_map) < 0.01
+
+
+def test_resume_continues_the_same_run(shapes: Path, tmp_path: Path) -> None:
+    straight = train(_tiny(shapes, tmp_path / "straight", epochs=2, eval_every=2), progress=False, log=lambda r: None)
+
+    class InterruptError(Exception):
+        pass
+
+    def stop_after_first_epoch(line: str) -> None:
+        raise InterruptError  # called right after epoch 1's checkpoint is written
+
+    cfg = _tiny(shapes, tmp_path / "resumed", epochs=2, eval_every=2)
+    with pytest.raises(InterruptError):
+        train(cfg, progress=False, log=stop_after_first_epoch)
+    assert read_checkpoint(tmp_path / "resumed" / "weights" / "last.pt")["epoch"] == 0
+    resumed = train(cfg, resume=True, progress=False, log=lambda r: None)
+    a = read_checkpoint(straight["last"])
+    b = read_checkpoint(resumed["last"])
+    assert b["epoch"] == 1 and len(b["history"]) == 2
+    for key in ("model", "ema"):
+        for name, value in a[key].items():
+            torch.testing.assert_close(value, b[key][name], rtol=0, atol=0, msg=f"{key}.{name} differs")
+
+
+def test_training_never_overwrites_a_previous_run(overfit: dict, shapes: Path) -> None:
+    best = Path(overfit["best"])
+    before = best.read_bytes()
+    with pytest.raises(ConfigError, match="--resume"):
+        train(_tiny(shapes, Path(overfit["out"]), epochs=1), progress=False)
+    assert best.read_bytes() == before
+
+
+def test_detector_returns_classes_boxes_centres(overfit: dict, shapes: Path) -> None:
+    det = Detector.from_checkpoint(overfit["best"], conf_threshold=0.1)
+    image_path = sorted((shapes.parent / "images" / "train").glob("*.png"))[0]
+    found = det.detect(image_path)
+    labels = np.loadtxt(shapes.parent / "labels" / "train" / (image_path.stem + ".txt"), ndmin=2)
+    h, w = read_image(image_path).shape[:2]
+    centres = np.array([d.centre for d in found])
+    for c, cx, cy, _, _ in labels:
+        # every part is found: a detection of its class with its centre within 4 px
+        dist = np.hypot(centres[:, 0] - cx * w, centres[:, 1] - cy * h)
+        k = int(dist.argmin())
+        assert dist[k] < 4.0 and found[k].class_id == int(c)
+        assert found[k].class_name == ("square", "disc", "triangle")[int(c)]
+    batch = det.detect([image_path, image_path])
+    assert len(batch) == 2 and len(batch[0]) == len(found)
+
+
+def test_eager_and_onnx_agree(overfit: dict, shapes: Path, tmp_path: Path) -> None:
+    onnx_path = export_onnx(overfit["best"], tmp_path / "tiny.onnx")
+    eager = Detector.from_checkpoint(overfit["best"], conf_threshold=0.1)
+    ort = OnnxDetector(onnx_path, conf_threshold=0.1)
+    assert ort.names == eager.names
+    images = sorted((shapes.parent / "images" / "train").glob("*.png"))[:4]
+    x, _ = eager.preprocess([read_image(p) for p in images])
+    np.testing.assert_allclose(ort.forward(x).numpy(), eager.forward(x).numpy(), rtol=1e-3, atol=1e-3)
+    for p in images:
+        a, b = eager.detect(p), ort.detect(p)
+        assert [d.class_id for d in a] == [d.class_id for d in b]
+        np.testing.assert_allclose([d.box for d in a], [d.box for d in b], atol=0.05)
+        np.testing.assert_allclose([d.score for d in a], [d.score for d in b], atol=1e-4)
+
+
+def test_cli_detect_eval_export(overfit: dict, shapes: Path, tmp_path: Path, capsys) -> None:
+    image = sorted((shapes.parent / "images" / "train").glob("*.png"))[0]
+    summary = tmp_path / "detect.json"
+    rc = main(
+        [
+            "detect",
+            str(image),
+            "--weights",
+            overfit["best"],
+            "--save-vis",
+            str(tmp_path / "vis"),
+            "--json",
+            str(summary),
+        ]
+    )
+    assert rc == 0
+    doc = json.loads(summary.read_text())
+    dets = doc["images"][0]["detections"]
+    assert dets and {"class", "score", "box_xyxy", "centre_px"} <= set(dets[0])
+    assert Path(doc["images"][0]["vis"]).is_file()
+    preds = tmp_path / "preds.json"
+    rc = main(
+        [
+            "eval",
+            "--data",
+            str(shapes),
+            "--weights",
+            overfit["best"],
+            "--split",
+            "val",
+            "--fps-images",
+            "2",
+            "--save-predictions",
+            str(preds),
+            "--json",
+            str(tmp_path / "eval.json"),
+        ]
+    )
+    assert rc == 0
+    ev = json.loads((tmp_path / "eval.json").read_text())
+    assert ev["map50"] > 0.9 and ev["fps_batch1"] > 0 and "ap_small" in ev["coco"]
+    assert {"image_id", "category_id", "bbox", "score"} <= set(json.loads(preds.read_text())[0])
+    rc = main(["export", "--weights", overfit["best"], "--out", str(tmp_path / "m.onnx")])
+    assert rc == 0 and (tmp_path / "m.onnx").stat().st_size > 0
+    capsys.readouterr()
+
+
+def test_bad_inputs_give_one_clear_message(overfit: dict, shapes: Path, tmp_path: Path, capsys) -> None:
+    # data.yaml naming a missing folder
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"path": str(tmp_path), "train": "images/train", "names": ["a"]}))
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_data_yaml(bad)
+    # a label outside [0, 1]
+    root = tmp_path / "ds"
+    data = make_shapes_dataset(root, n_train=2, n_val=1, size=(96, 96), seed=1)
+    (root / "labels" / "train" / "0000.txt").write_text("0 0.5 1.7 0.1 0.1\n")
+    with pytest.raises(ConfigError, match=r"normalised to \[0, 1\]"):
+        DetectionDataset(load_data_yaml(data), "train", 96)
+    # class count that does not match the weights
+    doc = yaml.safe_load(data.read_text())
+    doc["names"] = ["a", "b"]
+    two = tmp_path / "two.yaml"
+    two.write_text(yaml.safe_dump(doc))
+    assert main(["eval", "--data", str(two), "--weights", overfit["best"], "--split", "val"]) == 2
+    assert "detects 3 classes" in capsys.readouterr().err
+    # a corrupt checkpoint
+    corrupt = tmp_path / "corrupt.pt"
+    corrupt.write_bytes(Path(overfit["best"]).read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="not a readable detector checkpoint"):
+        load_model(corrupt)
+    # a file that is not an image
+    text = tmp_path / "notes.png"
+    text.write_text("not an image")
+    assert main(["detect", str(text), "--weights", overfit["best"]]) == 2
+    assert "is not an image" in capsys.readouterr().err
+    # CUDA where there is none
+    if not torch.cuda.is_available():
+        with pytest.raises(ConfigError, match="no CUDA"):
+            resolve_device("cuda")
+    with pytest.raises(ConfigError, match="choose cpu"):
+        resolve_device("tpu")

@@ -1,0 +1,261 @@
+"""``twin train``, ``twin eval``, ``twin detect`` and ``twin export``: thin wrappers over twin.detect."""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+from twin.errors import CheckpointError, ConfigError
+
+SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "yolov5s-i.pt"
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {v}")
+    return v
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0 <= v <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {v}")
+    return v
+
+
+def _weights_help() -> str:
+    return f"detector checkpoint (default: the shipped YOLOv5s-I, {SHIPPED_WEIGHTS.name})"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add the detector subcommands to the ``twin`` parser."""
+    from twin.detect.config import BOX_LOSSES, SCALES
+    from twin.detect.presets import PRESETS
+    from twin.detect.train import OPTIMIZERS
+
+    p = sub.add_parser(
+        "train",
+        help="train YOLOv5 / YOLOv5s-I on a YOLO-layout dataset",
+        description="Train a detector (default: the paper's YOLOv5s-I = YOLOv5s + CBAM after the neck C3 blocks + "
+        "EIoU box loss; Adam, batch 8, beta1 0.92, weight decay 5e-4). Writes OUT/weights/{last,best}.pt every "
+        "epoch, results.csv and plots. Flags override the preset; the preset overrides the defaults.",
+    )
+    p.add_argument("--data", type=Path, required=True, help="data.yaml (ultralytics style)")
+    p.add_argument(
+        "--preset",
+        choices=sorted(PRESETS),
+        help="cpu: 256 px, 500 imgs x 10 epochs (7-42 min on 2 cores); paper: 640 px, 300 epochs, a GPU",
+    )
+    p.add_argument("--out", type=Path, default=Path("runs/train"), help="run folder (default runs/train)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue OUT/weights/last.pt where it stopped (with its saved settings; --epochs may set a new total)",
+    )
+    p.add_argument("--scale", choices=sorted(SCALES), help="model scale (default s)")
+    p.add_argument("--no-cbam", dest="cbam", action="store_false", default=None, help="plain YOLOv5 (no CBAM)")
+    p.add_argument("--box-loss", choices=BOX_LOSSES, help="box regression loss (default eiou)")
+    p.add_argument("--imgsz", type=_positive, help="square training size in px, multiple of 32 (default 640)")
+    p.add_argument("--epochs", type=_positive, help="epochs (default 100)")
+    p.add_argument("--batch", type=_positive, help="batch size (default 8)")
+    p.add_argument("--optimizer", choices=OPTIMIZERS, help="adam (paper, default) or sgd")
+    p.add_argument("--lr0", type=float, help="initial learning rate (default 0.001)")
+    p.add_argument("--cos-lr", action="store_true", default=None, help="cosine LR decay instead of linear")
+    p.add_argument("--seed", type=int, help="seed (default 0)")
+    p.add_argument("--device", help="cpu, cuda or cuda:N (default cpu); multi-GPU: torchrun --nproc_per_node N")
+    p.add_argument(
+        "--bf16",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="bfloat16 autocast on CPU / float16 AMP on CUDA",
+    )
+    p.add_argument("--workers", type=int, help="data loader processes (default 0)")
+    p.add_argument("--limit-train", type=_positive, help="use only the first N training images")
+    p.add_argument("--limit-val", type=_positive, help="use only the first N validation images")
+    p.add_argument("--eval-every", type=_positive, help="validate every N epochs (default 1)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "eval",
+        help="P, R, mAP@0.5, mAP@0.5:0.95 (per class, COCO sizes) and FPS of a detector",
+        description="Evaluate with the YOLOv5 validation rules (conf 0.001, NMS IoU 0.6, 300 detections, IoU "
+        "0.50:0.05:0.95, 101-point AP, P/R at max mean F1) plus COCO AP small/medium/large (faster-coco-eval), "
+        "and FPS at batch 1 including pre- and post-processing.",
+    )
+    p.add_argument("--data", type=Path, required=True, help="data.yaml")
+    p.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help=_weights_help())
+    p.add_argument("--split", default="test", choices=("train", "val", "test"), help="split (default test)")
+    p.add_argument("--imgsz", type=_positive, help="letterbox size in px (default: the checkpoint's)")
+    p.add_argument("--batch", type=_positive, default=8, help="batch size for the metrics pass (default 8)")
+    p.add_argument("--limit", type=_positive, help="evaluate only the first N images")
+    p.add_argument("--fps-images", type=int, default=20, help="images timed at batch 1 for FPS (0 = skip)")
+    p.add_argument("--save-predictions", type=Path, metavar="FILE", help="write COCO-format detections (JSON)")
+    p.add_argument("--plots", type=Path, metavar="DIR", help="write PR curve and confusion matrix PNGs here")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser(
+        "detect",
+        help="find parts in images",
+        description="Run a detector on image files; prints class, score, box and pixel centre of each detection.",
+    )
+    p.add_argument("images", nargs="+", type=Path, help="image files (PNG/JPEG)")
+    p.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help=_weights_help())
+    p.add_argument("--onnx", type=Path, help="run this ONNX model with ONNX Runtime instead of --weights")
+    p.add_argument("--conf", type=_fraction, default=0.25, help="score threshold (default 0.25)")
+    p.add_argument("--iou", type=_fraction, default=0.45, help="NMS IoU (default 0.45)")
+    p.add_argument("--imgsz", type=_positive, help="letterbox size in px (default: the checkpoint's)")
+    p.add_argument("--save-vis", type=Path, metavar="DIR", help="write images with the detections drawn here")
+    p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.set_defaults(func=cmd_detect)
+
+    p = sub.add_parser(
+        "export",
+        help="export a detector checkpoint to ONNX",
+        description="Export to ONNX (BN fused, "
+        "dynamic batch/height/width, class names in the metadata) for ONNX Runtime.",
+    )
+    p.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help=_weights_help())
+    p.add_argument("--out", type=Path, required=True, help="ONNX file to write")
+    p.add_argument("--imgsz", type=_positive, help="trace size in px (default: the checkpoint's)")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.set_defaults(func=cmd_export)
+
+
+def cmd_train(args: argparse.Namespace) -> dict:
+    from twin.detect.presets import preset
+    from twin.detect.train import TrainConfig, train
+
+    settings = {"data": str(args.data), "out": str(args.out)}
+    if args.preset:
+        settings.update(preset(args.preset))
+    flags = {
+        "scale": args.scale,
+        "cbam": args.cbam,
+        "box_loss": args.box_loss,
+        "imgsz": args.imgsz,
+        "epochs": args.epochs,
+        "batch": args.batch,
+        "optimizer": args.optimizer,
+        "lr0": args.lr0,
+        "cos_lr": args.cos_lr,
+        "seed": args.seed,
+        "device": args.device,
+        "bf16": args.bf16,
+        "workers": args.workers,
+        "limit_train": args.limit_train,
+        "limit_val": args.limit_val,
+        "eval_every": args.eval_every,
+    }
+    settings.update({k: v for k, v in flags.items() if v is not None})
+    if settings.get("imgsz", 640) % 32:
+        raise ConfigError(f"--imgsz must be a multiple of 32 px, got {settings['imgsz']}")
+    if args.resume:  # the run's saved settings apply; only --epochs may change its length
+        return train(TrainConfig(**settings), resume=True, progress=not args.no_progress, epochs=args.epochs)
+    return train(TrainConfig(**settings), progress=not args.no_progress)
+
+
+def cmd_eval(args: argparse.Namespace) -> dict:
+    from twin.detect.checkpoint import load_model
+    from twin.detect.data import DetectionDataset, load_data_yaml
+    from twin.detect.evaluate import evaluate
+    from twin.detect.infer import Detector
+    from twin.detect.train import resolve_device
+    from twin.fileio import write_json_atomic
+
+    device = resolve_device(args.device)
+    spec = load_data_yaml(args.data)
+    model, _ = load_model(args.weights)
+    names = model.config.names
+    if len(names) != len(spec.names):
+        raise CheckpointError(
+            f"{args.weights} detects {len(names)} classes {list(names)} but {args.data} has {len(spec.names)} "
+            f"{list(spec.names)}; use weights trained on this class list"
+        )
+    imgsz = args.imgsz or model.config.imgsz
+    dataset = DetectionDataset(spec, args.split, imgsz, augment=False, limit=args.limit)
+    model.fuse()
+    result = evaluate(model.to(device), dataset, names, batch_size=args.batch, device=device)
+    summary = {
+        "command": "eval",
+        "weights": str(args.weights),
+        "model": model.config.label,
+        "split": args.split,
+        "imgsz": imgsz,
+        **result.summary(),
+    }
+    if args.fps_images:
+        det = Detector(model, names, imgsz, device=args.device, fuse=False)
+        paths = dataset.paths[: args.fps_images]
+        det.detect(paths[0])  # warm-up
+        times = []
+        for p in paths:
+            t0 = time.perf_counter()
+            det.detect(p)
+            times.append(time.perf_counter() - t0)
+        med = statistics.median(times)
+        summary["fps_batch1"] = round(1 / med, 2)
+        summary["ms_per_image_batch1"] = round(med * 1000, 2)
+    if args.save_predictions:
+        write_json_atomic(args.save_predictions, result.predictions)
+        summary["predictions"] = str(args.save_predictions)
+    if args.plots:
+        from twin.detect.plots import plot_run
+
+        args.plots.mkdir(parents=True, exist_ok=True)
+        summary["plots"] = [str(p) for p in plot_run(args.plots, [], result)[1:]]
+    return summary
+
+
+def _detector(args: argparse.Namespace):
+    if args.onnx:
+        from twin.detect.export import OnnxDetector
+
+        return OnnxDetector(args.onnx, imgsz=args.imgsz, conf_threshold=args.conf, iou_threshold=args.iou)
+    from twin.detect.infer import Detector
+
+    return Detector.from_checkpoint(
+        args.weights, imgsz=args.imgsz, device=args.device, conf_threshold=args.conf, iou_threshold=args.iou
+    )
+
+
+def cmd_detect(args: argparse.Namespace) -> dict:
+    from twin.detect.infer import as_rgb_image, draw_detections
+    from twin.fileio import write_png_atomic
+
+    det = _detector(args)
+    results = []
+    if args.save_vis:
+        args.save_vis.mkdir(parents=True, exist_ok=True)
+    for path in args.images:
+        image = as_rgb_image(path)
+        t0 = time.perf_counter()
+        found = det.detect(image)
+        ms = (time.perf_counter() - t0) * 1000
+        entry = {"image": str(path), "ms": round(ms, 2), "detections": [d.to_dict() for d in found]}
+        if args.save_vis:
+            vis = args.save_vis / (path.stem + "_det.png")
+            write_png_atomic(vis, draw_detections(image, found))
+            entry["vis"] = str(vis)
+        results.append(entry)
+    return {"command": "detect", "backend": "onnxruntime" if args.onnx else "torch", "images": results}
+
+
+def cmd_export(args: argparse.Namespace) -> dict:
+    from twin.detect.export import export_onnx
+
+    path = export_onnx(args.weights, args.out, imgsz=args.imgsz)
+    return {"command": "export", "weights": str(args.weights), "onnx": str(path), "bytes": path.stat().st_size}

@@ -1,0 +1,254 @@
+"""Detection datasets in the YOLO layout: data.yaml parsing and checks, labels, and the training loader.
+
+Layout (shared/DESIGN.md): ``images/{split}/*.png``, ``labels/{split}/*.txt`` with rows ``class cx cy w h``
+normalised to [0, 1], and an ultralytics-style ``data.yaml`` (path, train, val, test, names).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import yaml
+
+from twin.detect.augment import AugmentConfig, augment_hsv, letterbox, mosaic4, random_affine
+from twin.errors import ConfigError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
+
+
+@dataclass(frozen=True)
+class DataSpec:
+    """A parsed data.yaml.
+
+    Attributes:
+        root: Dataset root folder.
+        splits: Split name -> image folder.
+        names: Class names, index = class id.
+    """
+
+    root: Path
+    splits: dict[str, Path]
+    names: tuple[str, ...]
+
+    def images(self, split: str) -> list[Path]:
+        """Sorted image files of a split."""
+        if split not in self.splits:
+            raise ConfigError(f"data.yaml has no split {split!r}; it has {sorted(self.splits)}")
+        folder = self.splits[split]
+        return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+
+
+def load_data_yaml(path: str | Path) -> DataSpec:
+    """Read and check a data.yaml: the split folders exist and ``names`` is a list or an id -> name map."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"data.yaml not found: {path}")
+    try:
+        doc = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path} is not valid YAML: {exc}") from None
+    if not isinstance(doc, dict) or "names" not in doc:
+        raise ConfigError(f"{path} must be a mapping with 'names' and split folders (train, val, test)")
+    names = doc["names"]
+    if isinstance(names, dict):
+        names = [names[k] for k in sorted(names)]
+    if not isinstance(names, list) or not names:
+        raise ConfigError(f"{path}: 'names' must be a non-empty list or id -> name mapping, got {names!r}")
+    root = Path(doc.get("path") or path.parent)
+    if not root.is_absolute():
+        root = (path.parent / root).resolve()
+    splits = {}
+    for split in ("train", "val", "test"):
+        if doc.get(split) is None:
+            continue
+        folder = Path(doc[split])
+        folder = folder if folder.is_absolute() else root / folder
+        if not folder.is_dir():
+            raise ConfigError(f"{path}: the {split} folder {folder} does not exist")
+        splits[split] = folder
+    if not splits:
+        raise ConfigError(f"{path} names no split folder; expected keys train, val and/or test")
+    return DataSpec(root=root, splits=splits, names=tuple(str(n) for n in names))
+
+
+def label_path(image_path: Path) -> Path:
+    """``.../images/split/x.png`` -> ``.../labels/split/x.txt`` (the last ``images`` part is swapped)."""
+    parts = list(image_path.parts)
+    for i in range(len(parts) - 1, -1, -1):
+        if parts[i] == "images":
+            parts[i] = "labels"
+            break
+    else:
+        raise ConfigError(f"image {image_path} is not under an 'images' folder")
+    return Path(*parts).with_suffix(".txt")
+
+
+def read_labels(path: Path, nc: int) -> np.ndarray:
+    """``(n, 5)`` float array (class, cx, cy, w, h normalised); a missing file means no objects.
+
+    Raises:
+        ConfigError: a row that is not 5 numbers, a class id outside [0, nc), or coordinates outside [0, 1].
+    """
+    if not path.exists():
+        return np.zeros((0, 5), dtype=np.float32)
+    rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+    if not rows:
+        return np.zeros((0, 5), dtype=np.float32)
+    try:
+        labels = np.array(rows, dtype=np.float32)
+    except ValueError:
+        raise ConfigError(f"{path}: every label row must be 'class cx cy w h' numbers") from None
+    if labels.ndim != 2 or labels.shape[1] != 5:
+        raise ConfigError(f"{path}: every label row must have 5 values (class cx cy w h), got shape {labels.shape}")
+    cls = labels[:, 0]
+    if (cls < 0).any() or (cls >= nc).any() or (cls != np.round(cls)).any():
+        raise ConfigError(f"{path}: class ids must be integers in [0, {nc - 1}], got {sorted(set(cls.tolist()))}")
+    coords = labels[:, 1:]
+    if (coords < 0).any() or (coords > 1).any():
+        bad = coords[(coords < 0).any(1) | (coords > 1).any(1)][0]
+        raise ConfigError(f"{path}: label coordinates must be normalised to [0, 1], got {bad.tolist()}")
+    return labels
+
+
+def read_image(path: Path) -> np.ndarray:
+    """RGB uint8 ``(H, W, 3)``; raises ConfigError if the file is not a readable image."""
+    data = np.fromfile(str(path), dtype=np.uint8) if Path(path).is_file() else None
+    if data is None:
+        raise ConfigError(f"image not found: {path}")
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if img is None:
+        raise ConfigError(f"{path} is not an image OpenCV can read (expected PNG/JPEG/BMP)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+class DetectionDataset(torch.utils.data.Dataset):
+    """Images and labels of one split, resized so the long side is ``imgsz`` and cached in memory.
+
+    Training items are mosaic + affine + HSV + flip augmented; evaluation items are letterboxed to
+    ``imgsz`` square. Items: (``(3, S, S)`` uint8 tensor, ``(n, 6)`` labels (0, class, cx, cy, w, h)
+    normalised to the item, image path, (original h, w), (scale, pad x, pad y)).
+
+    Args:
+        spec: Parsed data.yaml.
+        split: "train", "val" or "test".
+        imgsz: Square size [px].
+        augment: Apply training augmentation.
+        aug: Augmentation strengths.
+        seed: Base seed; item ``i`` of epoch ``e`` uses a generator seeded from (seed, epoch, i).
+        limit: Use only the first ``limit`` images (None = all).
+    """
+
+    def __init__(
+        self,
+        spec: DataSpec,
+        split: str,
+        imgsz: int,
+        augment: bool = False,
+        aug: AugmentConfig | None = None,
+        seed: int = 0,
+        limit: int | None = None,
+    ):
+        self.paths = spec.images(split)[:limit]
+        if not self.paths:
+            raise ConfigError(f"the {split} split of {spec.root} has no images ({', '.join(IMAGE_SUFFIXES)})")
+        self.nc = len(spec.names)
+        self.imgsz = imgsz
+        self.augment = augment
+        self.aug = aug or AugmentConfig()
+        self.seed = seed
+        self.epoch = 0
+        self.labels = [read_labels(label_path(p), self.nc) for p in self.paths]
+        self._cache: list[tuple[np.ndarray, tuple[int, int]] | None] = [None] * len(self.paths)
+
+    def __len__(self) -> int:
+        return len(self.paths)
+
+    def set_epoch(self, epoch: int) -> None:
+        """Reseed augmentation for a new epoch (deterministic per epoch and item)."""
+        self.epoch = epoch
+
+    def load(self, i: int) -> tuple[np.ndarray, tuple[int, int]]:
+        """Image ``i`` resized so its long side is ``imgsz``, and its original (h, w)."""
+        cached = self._cache[i]
+        if cached is None:
+            img = read_image(self.paths[i])
+            h0, w0 = img.shape[:2]
+            r = self.imgsz / max(h0, w0)
+            if r != 1:
+                interp = cv2.INTER_LINEAR if r > 1 or self.augment else cv2.INTER_AREA
+                img = cv2.resize(img, (round(w0 * r), round(h0 * r)), interpolation=interp)
+            cached = (img, (h0, w0))
+            self._cache[i] = cached
+        return cached
+
+    def _pixel_labels(self, i: int, w: int, h: int, padx: float = 0, pady: float = 0) -> np.ndarray:
+        lab = self.labels[i]
+        out = np.zeros((len(lab), 5), dtype=np.float64)
+        if len(lab):
+            out[:, 0] = lab[:, 0]
+            out[:, 1] = (lab[:, 1] - lab[:, 3] / 2) * w + padx
+            out[:, 2] = (lab[:, 2] - lab[:, 4] / 2) * h + pady
+            out[:, 3] = (lab[:, 1] + lab[:, 3] / 2) * w + padx
+            out[:, 4] = (lab[:, 2] + lab[:, 4] / 2) * h + pady
+        return out
+
+    def __getitem__(self, i: int):
+        s = self.imgsz
+        img0, (h0, w0) = self.load(i)
+        rng = np.random.default_rng([self.seed, self.epoch, i])
+        shapes = (1.0, 0.0, 0.0)
+        if self.augment:
+            a = self.aug
+            if rng.random() < a.mosaic:
+                idx = [i, *rng.integers(0, len(self), 3).tolist()]
+                imgs, labs = [], []
+                for k in idx:
+                    im, _ = self.load(k)
+                    imgs.append(im)
+                    labs.append(self._pixel_labels(k, im.shape[1], im.shape[0]))
+                img, labels = mosaic4(imgs, labs, s, rng)
+                img, labels = random_affine(
+                    img, labels, rng, a.degrees, a.translate, a.scale, border=(-s // 2, -s // 2)
+                )
+            else:
+                img, r, (px, py) = letterbox(img0, s)
+                labels = self._pixel_labels(i, img0.shape[1], img0.shape[0])
+                labels[:, 1:] = labels[:, 1:] * r + [px, py, px, py]
+                img, labels = random_affine(img, labels, rng, a.degrees, a.translate, a.scale)
+            img = np.ascontiguousarray(img)
+            augment_hsv(img, rng, a.hsv_h, a.hsv_s, a.hsv_v)
+            if rng.random() < a.fliplr:
+                img = np.ascontiguousarray(img[:, ::-1])
+                if len(labels):
+                    labels[:, [1, 3]] = s - labels[:, [3, 1]]
+            if rng.random() < a.flipud:
+                img = np.ascontiguousarray(img[::-1])
+                if len(labels):
+                    labels[:, [2, 4]] = s - labels[:, [4, 2]]
+        else:
+            img, r, (px, py) = letterbox(img0, s)
+            labels = self._pixel_labels(i, img0.shape[1], img0.shape[0])
+            labels[:, 1:] = labels[:, 1:] * r + [px, py, px, py]
+            shapes = (r * img0.shape[1] / w0, px, py)  # scale from original pixels to letterboxed pixels
+        out = torch.zeros((len(labels), 6))
+        if len(labels):
+            lab = torch.from_numpy(labels).float()
+            out[:, 1] = lab[:, 0]
+            out[:, 2] = (lab[:, 1] + lab[:, 3]) / 2 / s
+            out[:, 3] = (lab[:, 2] + lab[:, 4]) / 2 / s
+            out[:, 4] = (lab[:, 3] - lab[:, 1]) / s
+            out[:, 5] = (lab[:, 4] - lab[:, 2]) / s
+        tensor = torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))
+        return tensor, out, str(self.paths[i]), (h0, w0), shapes
+
+
+def collate(batch: list) -> tuple[torch.Tensor, torch.Tensor, list[str], list, list]:
+    """Stack images; concatenate labels with the image index in column 0."""
+    imgs, labels, paths, shapes0, shapes = zip(*batch, strict=True)
+    for k, lab in enumerate(labels):
+        lab[:, 0] = k
+    return torch.stack(imgs, 0), torch.cat(labels, 0), list(paths), list(shapes0), list(shapes)

@@ -1,0 +1,175 @@
+"""Validation of a detector on a dataset split with the YOLOv5 rules (conf 0.001, NMS IoU 0.6, 300 per image),
+plus COCO reference numbers (faster-coco-eval) and COCO-format predictions."""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from twin.detect.boxes import non_max_suppression
+from twin.detect.data import DetectionDataset, collate
+from twin.detect.metrics import ConfusionMatrix, ap_per_class, coco_eval, match_detections
+
+
+@dataclass
+class EvalResult:
+    """Metrics of one evaluation; ``summary()`` gives the JSON-ready dict."""
+
+    names: tuple[str, ...]
+    precision: float
+    recall: float
+    map50: float
+    map: float
+    per_class: dict[str, dict[str, float]]
+    coco: dict
+    n_images: int
+    n_labels: int
+    seconds_per_image: float
+    confusion: np.ndarray
+    pr_curve: tuple[np.ndarray, np.ndarray]
+    predictions: list[dict]
+
+    @property
+    def fitness(self) -> float:
+        """YOLOv5 model-selection score: 0.1 mAP@0.5 + 0.9 mAP@0.5:0.95."""
+        return 0.1 * self.map50 + 0.9 * self.map
+
+    def summary(self) -> dict:
+        return {
+            "precision": round(self.precision, 5),
+            "recall": round(self.recall, 5),
+            "map50": round(self.map50, 5),
+            "map50_95": round(self.map, 5),
+            "coco": {
+                k: (round(v, 5) if isinstance(v, float) else [round(x, 5) for x in v]) for k, v in self.coco.items()
+            },
+            "per_class": self.per_class,
+            "images": self.n_images,
+            "labels": self.n_labels,
+            "model_ms_per_image": round(self.seconds_per_image * 1000, 2),
+        }
+
+
+def _labels_pixels(labels: np.ndarray, w: int, h: int) -> np.ndarray:
+    out = np.zeros((len(labels), 5))
+    if len(labels):
+        out[:, 0] = labels[:, 0]
+        out[:, 1] = (labels[:, 1] - labels[:, 3] / 2) * w
+        out[:, 2] = (labels[:, 2] - labels[:, 4] / 2) * h
+        out[:, 3] = (labels[:, 1] + labels[:, 3] / 2) * w
+        out[:, 4] = (labels[:, 2] + labels[:, 4] / 2) * h
+    return out
+
+
+@torch.no_grad()
+def evaluate(
+    model: torch.nn.Module,
+    dataset: DetectionDataset,
+    names: tuple[str, ...],
+    batch_size: int = 8,
+    conf_threshold: float = 0.001,
+    iou_threshold: float = 0.6,
+    max_det: int = 300,
+    bf16: bool = False,
+    device: str | torch.device = "cpu",
+) -> EvalResult:
+    """Run ``model`` over ``dataset`` (letterboxed, no augmentation) and score it in original pixels.
+
+    Args:
+        model: A :class:`YOLOv5` (put in eval mode here, restored after).
+        dataset: The split (``augment=False``).
+        names: Class names.
+        batch_size: Images per forward pass.
+        conf_threshold, iou_threshold, max_det: YOLOv5 validation NMS settings.
+        bf16: CPU/GPU autocast to bfloat16.
+        device: Where the model lives.
+    """
+    was_training = model.training
+    model.eval()
+    index = {str(p): i for i, p in enumerate(dataset.paths)}
+    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate)
+    stats_tp, stats_conf, stats_cls, target_cls = [], [], [], []
+    confusion = ConfusionMatrix(len(names))
+    images, annotations, predictions = [], [], []
+    model_time = 0.0
+    device = torch.device(device)
+    dtype = torch.bfloat16 if bf16 else torch.float32
+    for imgs, _, paths, shapes0, shapes in loader:
+        x = imgs.to(device).float() / 255
+        t0 = time.perf_counter()
+        ctx = torch.autocast(device.type, dtype=dtype) if bf16 else contextlib.nullcontext()
+        with ctx:
+            raw = model(x)
+        dets = non_max_suppression(raw.float(), conf_threshold, iou_threshold, max_det)
+        model_time += time.perf_counter() - t0
+        for det, path, (h0, w0), (scale, padx, pady) in zip(dets, paths, shapes0, shapes, strict=True):
+            i = index[path]
+            det = det.cpu().numpy().astype(np.float64)
+            if len(det):
+                det[:, [0, 2]] = ((det[:, [0, 2]] - padx) / scale).clip(0, w0)
+                det[:, [1, 3]] = ((det[:, [1, 3]] - pady) / scale).clip(0, h0)
+            labels = _labels_pixels(dataset.labels[i], w0, h0)
+            stats_tp.append(match_detections(det, labels))
+            stats_conf.append(det[:, 4])
+            stats_cls.append(det[:, 5])
+            target_cls.append(labels[:, 0])
+            confusion.update(det, labels)
+            images.append({"id": i, "width": int(w0), "height": int(h0), "file_name": path})
+            for lab in labels:
+                bw, bh = lab[3] - lab[1], lab[4] - lab[2]
+                annotations.append(
+                    {
+                        "id": len(annotations) + 1,
+                        "image_id": i,
+                        "category_id": int(lab[0]),
+                        "bbox": [float(lab[1]), float(lab[2]), float(bw), float(bh)],
+                        "area": float(bw * bh),
+                        "iscrowd": 0,
+                    }
+                )
+            for d in det:
+                predictions.append(
+                    {
+                        "image_id": i,
+                        "category_id": int(d[5]),
+                        "bbox": [
+                            round(float(d[0]), 3),
+                            round(float(d[1]), 3),
+                            round(float(d[2] - d[0]), 3),
+                            round(float(d[3] - d[1]), 3),
+                        ],
+                        "score": round(float(d[4]), 5),
+                    }
+                )
+    model.train(was_training)
+    tp = np.concatenate(stats_tp, 0)
+    metrics = ap_per_class(tp, np.concatenate(stats_conf), np.concatenate(stats_cls), np.concatenate(target_cls))
+    coco = coco_eval(images, annotations, predictions, names)
+    per_class = {}
+    for k, c in enumerate(metrics.classes):
+        per_class[names[c]] = {
+            "precision": round(float(metrics.precision[k]), 5),
+            "recall": round(float(metrics.recall[k]), 5),
+            "map50": round(float(metrics.ap[k, 0]), 5),
+            "map50_95": round(float(metrics.ap[k].mean()), 5),
+            "labels": int((np.concatenate(target_cls) == c).sum()),
+        }
+    return EvalResult(
+        names=names,
+        precision=metrics.mp,
+        recall=metrics.mr,
+        map50=metrics.map50,
+        map=metrics.map,
+        per_class=per_class,
+        coco=coco,
+        n_images=len(images),
+        n_labels=len(annotations),
+        seconds_per_image=model_time / max(len(images), 1),
+        confusion=confusion.matrix,
+        pr_curve=metrics.pr_curve,
+        predictions=predictions,
+    )

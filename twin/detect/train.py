@@ -1,0 +1,456 @@
+"""Training loop for YOLOv5 / YOLOv5s-I: Adam (paper) or SGD, warmup, linear or cosine LR, EMA, bf16/AMP,
+per-epoch checkpoints with exact resume, metrics CSV and plots, and torchrun DDP.
+
+Paper recipe (shared/REFERENCE.md section 1): Adam, batch 8, beta1 0.92, weight decay 5e-4. Warmup, LR
+schedule, parameter groups (no decay on BatchNorm weights and biases), nominal batch size 64 with gradient
+accumulation and EMA follow ultralytics/yolov5 v7.0 train.py.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+from copy import deepcopy
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from twin.detect.augment import AugmentConfig
+from twin.detect.checkpoint import read_checkpoint, save_checkpoint
+from twin.detect.config import BOX_LOSSES, ModelConfig
+from twin.detect.data import DetectionDataset, collate, load_data_yaml
+from twin.detect.evaluate import EvalResult, evaluate
+from twin.detect.loss import YoloLoss
+from twin.detect.model import YOLOv5
+from twin.errors import ConfigError
+
+OPTIMIZERS = ("adam", "sgd")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of one training run (saved into every checkpoint).
+
+    Attributes:
+        data: data.yaml path.
+        out: Run folder (weights/, results.csv, plots).
+        scale, cbam, box_loss: Model variant (YOLOv5s-I = "s", True, "eiou").
+        imgsz: Square training size [px].
+        epochs, batch: Length and batch size.
+        optimizer: "adam" (paper) or "sgd".
+        lr0, lrf: Initial LR and final LR fraction.
+        momentum: Adam beta1 / SGD momentum (paper 0.92).
+        weight_decay: Decoupled by parameter group like v7.0 (paper 5e-4).
+        warmup_epochs, warmup_bias_lr: Linear warmup (at least 100 iterations).
+        cos_lr: Cosine instead of linear LR decay.
+        nbs: Nominal batch size (gradients accumulate to it).
+        ema_decay, ema_tau: EMA decay = ema_decay (1 - exp(-updates / tau)); v7.0 uses 0.9999 and 2000, which
+            suit runs of many thousand updates; short runs need a smaller decay.
+        close_mosaic: Turn mosaic off for the last N epochs.
+        seed: Seed of weights init, shuffling and augmentation.
+        limit_train, limit_val: Use only the first N images of a split (None = all).
+        workers: DataLoader worker processes.
+        device: "cpu", "cuda", "cuda:N".
+        bf16: Autocast to bfloat16 (CPU) / float16 AMP (CUDA).
+        width: Width multiple override (tiny test models).
+        eval_every: Validate every N epochs (and always at the last).
+        aug: Augmentation strengths.
+    """
+
+    data: str
+    out: str
+    scale: str = "s"
+    cbam: bool = True
+    box_loss: str = "eiou"
+    imgsz: int = 640
+    epochs: int = 100
+    batch: int = 8
+    optimizer: str = "adam"
+    lr0: float = 0.001
+    lrf: float = 0.01
+    momentum: float = 0.92
+    weight_decay: float = 5e-4
+    warmup_epochs: float = 3.0
+    warmup_bias_lr: float = 0.1
+    cos_lr: bool = False
+    nbs: int = 64
+    ema_decay: float = 0.9999
+    ema_tau: float = 2000.0
+    close_mosaic: int = 0
+    seed: int = 0
+    limit_train: int | None = None
+    limit_val: int | None = None
+    workers: int = 0
+    device: str = "cpu"
+    bf16: bool = False
+    width: float | None = None
+    eval_every: int = 1
+    aug: AugmentConfig = field(default_factory=AugmentConfig)
+
+    def __post_init__(self) -> None:
+        if self.optimizer not in OPTIMIZERS:
+            raise ConfigError(f"unknown optimizer {self.optimizer!r}; choose one of {list(OPTIMIZERS)}")
+        if self.box_loss not in BOX_LOSSES:
+            raise ConfigError(f"unknown box loss {self.box_loss!r}; choose one of {list(BOX_LOSSES)}")
+        if self.epochs < 1 or self.batch < 1:
+            raise ConfigError(f"epochs and batch must be >= 1, got epochs={self.epochs}, batch={self.batch}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TrainConfig:
+        d = dict(d)
+        d["aug"] = AugmentConfig(**d.get("aug", {}))
+        return cls(**d)
+
+
+def resolve_device(name: str) -> torch.device:
+    """``torch.device`` for a name; raises ConfigError for CUDA where there is none."""
+    if name == "cpu":
+        return torch.device("cpu")
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device {name!r} asked for, but this torch build sees no CUDA GPU; use --device cpu")
+        return torch.device(name)
+    raise ConfigError(f"unknown device {name!r}; choose cpu, cuda or cuda:N")
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+class ModelEMA:
+    """Exponential moving average of the weights (v7.0 ``ModelEMA``); buffers are copied."""
+
+    def __init__(self, model: nn.Module, decay: float = 0.9999, tau: float = 2000.0, updates: int = 0):
+        self.ema = deepcopy(model).eval()
+        self.updates = updates
+        self.decay_at = lambda x: decay * (1 - math.exp(-x / tau))
+        for p in self.ema.parameters():
+            p.requires_grad_(False)
+
+    @torch.no_grad()
+    def update(self, model: nn.Module) -> None:
+        self.updates += 1
+        d = self.decay_at(self.updates)
+        msd = model.state_dict()
+        for k, v in self.ema.state_dict().items():
+            if v.dtype.is_floating_point:
+                v.mul_(d).add_(msd[k].detach(), alpha=1 - d)
+
+
+def _param_groups(model: nn.Module) -> tuple[list, list, list]:
+    """(BatchNorm weights, other weights, biases), like v7.0 ``smart_optimizer``."""
+    bn_w, w, b = [], [], []
+    for module in model.modules():
+        for name, p in module.named_parameters(recurse=False):
+            if name == "bias":
+                b.append(p)
+            elif isinstance(module, nn.BatchNorm2d):
+                bn_w.append(p)
+            else:
+                w.append(p)
+    return bn_w, w, b
+
+
+def build_optimizer(model: nn.Module, cfg: TrainConfig, weight_decay: float) -> torch.optim.Optimizer:
+    bn_w, w, b = _param_groups(model)
+    if cfg.optimizer == "adam":
+        opt = torch.optim.Adam(b, lr=cfg.lr0, betas=(cfg.momentum, 0.999))
+    else:
+        opt = torch.optim.SGD(b, lr=cfg.lr0, momentum=cfg.momentum, nesterov=True)
+    opt.add_param_group({"params": w, "weight_decay": weight_decay})
+    opt.add_param_group({"params": bn_w, "weight_decay": 0.0})
+    return opt
+
+
+class EpochSampler(torch.utils.data.Sampler):
+    """Seeded shuffle per epoch; yields ``epoch * n + i`` so workers know the epoch (persistent workers).
+
+    Under DDP every rank takes its own stride of the same permutation.
+    """
+
+    def __init__(self, n: int, seed: int, rank: int = 0, world: int = 1):
+        self.n, self.seed, self.rank, self.world = n, seed, rank, world
+        self.epoch = 0
+
+    def __iter__(self):
+        g = torch.Generator().manual_seed(self.seed * 1000003 + self.epoch)
+        perm = torch.randperm(self.n, generator=g).tolist()
+        perm = perm[self.rank :: self.world]
+        return iter([self.epoch * self.n + i for i in perm])
+
+    def __len__(self) -> int:
+        return len(range(self.rank, self.n, self.world))
+
+
+class EpochDataset(torch.utils.data.Dataset):
+    """Wraps a DetectionDataset so that index ``epoch * n + i`` means item ``i`` augmented for ``epoch``."""
+
+    def __init__(self, base: DetectionDataset, mosaic_off_from: int | None):
+        self.base = base
+        self.mosaic_off_from = mosaic_off_from
+        self.mosaic = base.aug.mosaic
+
+    def __len__(self) -> int:
+        return len(self.base)
+
+    def __getitem__(self, index: int):
+        epoch, i = divmod(index, len(self.base))
+        self.base.epoch = epoch
+        off = self.mosaic_off_from is not None and epoch >= self.mosaic_off_from
+        self.base.aug = dataclasses.replace(self.base.aug, mosaic=0.0 if off else self.mosaic)
+        return self.base[i]
+
+
+@dataclass
+class TrainState:
+    epoch: int = 0  # next epoch to run
+    best_fitness: float = -1.0
+    history: list[dict] = field(default_factory=list)
+
+
+CSV_FIELDS = (
+    "epoch",
+    "box_loss",
+    "obj_loss",
+    "cls_loss",
+    "precision",
+    "recall",
+    "map50",
+    "map50_95",
+    "lr",
+    "epoch_s",
+    "images_per_s",
+)
+
+
+def _ddp_env() -> tuple[int, int, int]:
+    return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
+
+
+def prepare_run_folder(out: Path, resume: bool) -> None:
+    """Refuse to overwrite a previous run's weights unless resuming it."""
+    weights = out / "weights"
+    if not resume and weights.exists() and any(weights.glob("*.pt")):
+        raise ConfigError(
+            f"{out} already holds a training run ({weights}); pass --resume to continue it or choose a new --out "
+            "(a previous run's best weights are never overwritten)"
+        )
+    weights.mkdir(parents=True, exist_ok=True)
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, log=print, epochs: int | None = None) -> dict:
+    """Train a detector; returns a summary with the best metrics and the weight paths.
+
+    Args:
+        cfg: Run settings (ignored in favour of the saved ones when ``resume``).
+        resume: Continue ``cfg.out/weights/last.pt`` exactly where it stopped.
+        epochs: With ``resume``, a new total epoch count (the LR schedule and mosaic switch-off follow it);
+            None keeps the saved one, which continues the run exactly.
+        progress: Show a tqdm bar with the running losses.
+        log: Where per-epoch lines go.
+    """
+    out = Path(cfg.out)
+    rank, world, local_rank = _ddp_env()
+    ckpt = None
+    if resume:
+        last = out / "weights" / "last.pt"
+        ckpt = read_checkpoint(last)
+        cfg = TrainConfig.from_dict(ckpt["train_config"])
+        if epochs is not None:
+            if epochs <= ckpt["epoch"] + 1:
+                raise ConfigError(f"--epochs {epochs} must exceed the {ckpt['epoch'] + 1} epochs {out} has done")
+            cfg = dataclasses.replace(cfg, epochs=epochs)
+    spec = load_data_yaml(cfg.data)
+    device = resolve_device(cfg.device)
+    if world > 1:
+        backend = "nccl" if device.type == "cuda" else "gloo"
+        torch.distributed.init_process_group(backend)
+        if device.type == "cuda":
+            device = torch.device("cuda", local_rank)
+            torch.cuda.set_device(device)
+    if rank == 0:
+        prepare_run_folder(out, resume)
+    seed_everything(cfg.seed)
+    mcfg = ModelConfig(names=spec.names, scale=cfg.scale, cbam=cfg.cbam, imgsz=cfg.imgsz, width_override=cfg.width)
+    model = YOLOv5(mcfg).to(device)
+    train_set = DetectionDataset(
+        spec, "train", cfg.imgsz, augment=True, aug=cfg.aug, seed=cfg.seed, limit=cfg.limit_train
+    )
+    val_split = "val" if "val" in spec.splits else "test"
+    val_set = DetectionDataset(spec, val_split, cfg.imgsz, augment=False, limit=cfg.limit_val)
+    accumulate = max(round(cfg.nbs / (cfg.batch * world)), 1)
+    weight_decay = cfg.weight_decay * cfg.batch * world * accumulate / cfg.nbs
+    optimizer = build_optimizer(model, cfg, weight_decay)
+    ema = ModelEMA(model, decay=cfg.ema_decay, tau=cfg.ema_tau) if rank == 0 else None
+    state = TrainState()
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        if ema is not None:
+            ema.ema.load_state_dict(ckpt["ema"])
+            ema.updates = ckpt["ema_updates"]
+        state = TrainState(epoch=ckpt["epoch"] + 1, best_fitness=ckpt["best_fitness"], history=ckpt["history"])
+        if state.epoch >= cfg.epochs:
+            raise ConfigError(f"{out} already finished all {cfg.epochs} epochs; nothing to resume")
+    loss_fn = YoloLoss(model, cfg.box_loss, cfg.imgsz)
+    train_model = model
+    if world > 1:
+        train_model = nn.parallel.DistributedDataParallel(
+            model, device_ids=[local_rank] if device.type == "cuda" else None
+        )
+    sampler = EpochSampler(len(train_set), cfg.seed, rank, world)
+    mosaic_off = cfg.epochs - cfg.close_mosaic if cfg.close_mosaic else None
+    loader = torch.utils.data.DataLoader(
+        EpochDataset(train_set, mosaic_off),
+        batch_size=cfg.batch,
+        sampler=sampler,
+        collate_fn=collate,
+        num_workers=cfg.workers,
+        persistent_workers=cfg.workers > 0,
+        drop_last=False,
+    )
+    nb = len(loader)
+    warmup_iters = max(round(cfg.warmup_epochs * nb), 100) if cfg.warmup_epochs > 0 else 0
+
+    def lr_factor(epoch: float) -> float:
+        x = epoch / cfg.epochs
+        if cfg.cos_lr:
+            return ((1 - math.cos(x * math.pi)) / 2) * (cfg.lrf - 1) + 1
+        return (1 - x) * (1.0 - cfg.lrf) + cfg.lrf
+
+    use_amp = cfg.bf16
+    amp_dtype = torch.bfloat16 if device.type == "cpu" else torch.float16
+    scaler = torch.amp.GradScaler("cuda", enabled=use_amp and device.type == "cuda")
+    csv_path = out / "results.csv"
+    result: EvalResult | None = None
+    for epoch in range(state.epoch, cfg.epochs):
+        t_epoch = time.perf_counter()
+        sampler.epoch = epoch
+        model.train()
+        mloss = torch.zeros(3)
+        bar = loader
+        if progress and rank == 0:
+            from tqdm import tqdm
+
+            bar = tqdm(loader, total=nb, desc=f"epoch {epoch + 1}/{cfg.epochs}", file=sys.stderr, mininterval=5)
+        optimizer.zero_grad()
+        for i, (imgs, targets, _, _, _) in enumerate(bar):
+            it = i + nb * epoch
+            imgs = imgs.to(device).float() / 255
+            targets = targets.to(device)
+            if it <= warmup_iters and warmup_iters:
+                accumulate = max(1, round(np.interp(it, [0, warmup_iters], [1, cfg.nbs / (cfg.batch * world)])))
+                for j, g in enumerate(optimizer.param_groups):
+                    # biases (group 0) start high; warmup_bias_lr is relative to the SGD reference lr0 = 0.01
+                    start = cfg.warmup_bias_lr * cfg.lr0 / 0.01 if j == 0 else 0.0
+                    g["lr"] = float(np.interp(it, [0, warmup_iters], [start, cfg.lr0 * lr_factor(epoch)]))
+            with torch.autocast(device.type, dtype=amp_dtype, enabled=use_amp):
+                preds = train_model(imgs)
+            loss, items = loss_fn([p.float() for p in preds], targets)
+            if world > 1:
+                loss = loss * world
+            scaler.scale(loss).backward()
+            if (i + 1) % accumulate == 0 or i == nb - 1:
+                scaler.unscale_(optimizer)
+                nn.utils.clip_grad_norm_(model.parameters(), max_norm=10.0)
+                scaler.step(optimizer)
+                scaler.update()
+                optimizer.zero_grad()
+                if ema is not None:
+                    ema.update(model)
+            mloss = (mloss * i + items.cpu()) / (i + 1)
+            if bar is not loader:
+                bar.set_postfix(box=f"{mloss[0]:.4f}", obj=f"{mloss[1]:.4f}", cls=f"{mloss[2]:.4f}", refresh=False)
+        for g in optimizer.param_groups:
+            g["lr"] = cfg.lr0 * lr_factor(epoch + 1)
+        if rank != 0:
+            continue
+        epoch_s = time.perf_counter() - t_epoch
+        row = {
+            "epoch": epoch + 1,
+            "box_loss": float(mloss[0]),
+            "obj_loss": float(mloss[1]),
+            "cls_loss": float(mloss[2]),
+            "lr": optimizer.param_groups[1]["lr"],
+            "epoch_s": round(epoch_s, 2),
+            "images_per_s": round(len(train_set) / epoch_s, 3),
+            "precision": "",
+            "recall": "",
+            "map50": "",
+            "map50_95": "",
+        }
+        last_epoch = epoch == cfg.epochs - 1
+        fitness = None
+        if last_epoch or (epoch + 1) % cfg.eval_every == 0:
+            result = evaluate(ema.ema, val_set, spec.names, batch_size=cfg.batch, bf16=False, device=device)
+            row.update(precision=result.precision, recall=result.recall, map50=result.map50, map50_95=result.map)
+            fitness = result.fitness
+        state.history.append(row)
+        improved = fitness is not None and fitness > state.best_fitness
+        if improved:
+            state.best_fitness = fitness
+        payload = {
+            "model_config": mcfg.to_dict(),
+            "train_config": cfg.to_dict(),
+            "epoch": epoch,
+            "model": model.state_dict(),
+            "ema": ema.ema.state_dict(),
+            "ema_updates": ema.updates,
+            "optimizer": optimizer.state_dict(),
+            "best_fitness": state.best_fitness,
+            "history": state.history,
+            "metrics": result.summary() if result is not None and fitness is not None else None,
+        }
+        save_checkpoint(out / "weights" / "last.pt", payload)
+        if improved:
+            save_checkpoint(out / "weights" / "best.pt", payload)
+        _write_csv(csv_path, state.history)
+        log(json.dumps({k: (round(v, 5) if isinstance(v, float) else v) for k, v in row.items()}))
+    if world > 1:
+        torch.distributed.destroy_process_group()
+    if rank != 0:
+        return {}
+    from twin.detect.plots import plot_run
+
+    plots = plot_run(out, state.history, result) if result is not None else []
+    best = out / "weights" / "best.pt"
+    return {
+        "command": "train",
+        "out": str(out),
+        "model": mcfg.label,
+        "box_loss": cfg.box_loss,
+        "epochs": cfg.epochs,
+        "best_fitness": round(state.best_fitness, 5),
+        "best": str(best) if best.exists() else None,
+        "last": str(out / "weights" / "last.pt"),
+        "final_val": result.summary() if result is not None else None,
+        "plots": [str(p) for p in plots],
+        "train_s": round(sum(r["epoch_s"] for r in state.history), 1),
+    }
+
+
+def _write_csv(path: Path, rows: list[dict]) -> None:
+    import io
+
+    from twin.fileio import write_bytes_atomic
+
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: r.get(k, "") for k in CSV_FIELDS})
+    write_bytes_atomic(path, buf.getvalue().encode())
