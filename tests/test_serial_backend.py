@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import re
 import socket
 import threading
 import time
@@ -274,13 +275,49 @@ def test_nothing_listening():
         SerialController(f"socket://127.0.0.1:{port}").connect()
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root ignores file permissions")
-def test_permission_denied(tmp_path):
-    path = tmp_path / "ttyFAKE"
-    path.write_bytes(b"")
-    path.chmod(0)
-    with pytest.raises(SerialLinkError, match="permission denied.*dialout"):
-        SerialController(str(path)).connect()
+def _drop_file_permission_override() -> None:
+    """In a child before exec: remove CAP_DAC_OVERRIDE and CAP_DAC_READ_SEARCH from the capability
+    bounding set, so that even root is bound by file modes after the exec."""
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    pr_capbset_drop, cap_dac_override, cap_dac_read_search = 24, 1, 2
+    for cap in (cap_dac_override, cap_dac_read_search):
+        if libc.prctl(pr_capbset_drop, cap, 0, 0, 0) != 0:
+            raise OSError(ctypes.get_errno(), "prctl(PR_CAPBSET_DROP) failed")
+
+
+def test_permission_denied():
+    """An unreadable port names the dialout group. Root ignores file modes, so as root the check runs
+    in a child process whose capability bounding set lacks the file-permission overrides."""
+    import subprocess
+    import sys
+    import tempfile
+
+    folder = tempfile.mkdtemp(prefix="twin-perm-", dir="/tmp")
+    try:
+        os.chmod(folder, 0o755)
+        path = os.path.join(folder, "ttyFAKE")
+        with open(path, "wb"):
+            pass
+        os.chmod(path, 0)
+        code = (
+            "from twin.control.serial_backend import SerialController\n"
+            "from twin.errors import SerialLinkError\n"
+            "try:\n"
+            f"    SerialController({path!r}).connect()\n"
+            "except SerialLinkError as exc:\n"
+            "    print(exc)\n"
+        )
+        drop = _drop_file_permission_override if os.geteuid() == 0 else None
+        result = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, preexec_fn=drop, cwd=folder
+        )
+        assert re.search("permission denied.*dialout", result.stdout), result.stdout + result.stderr
+    finally:
+        os.chmod(path, 0o600)
+        os.remove(path)
+        os.rmdir(folder)
 
 
 @pytest.mark.parametrize("transport", ["pty", "socket"])

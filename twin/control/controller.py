@@ -28,16 +28,11 @@ import numpy as np
 import numpy.typing as npt
 
 from twin.control import safety
+from twin.control.backends import BACKENDS  # the registry lives in a light module (cheap CLI start)
 from twin.control.kinematics import tcp_pose
 from twin.control.safety import MotionLimits
 from twin.control.trajectory import JointTrajectory, limit_violation, plan_joint_move
 from twin.errors import ConfigError, MotionError, NotConnectedError, SafetyLimitError
-
-#: Backend name -> "module:ClassName", imported only when that backend is made.
-BACKENDS: dict[str, str] = {
-    "sim": "twin.control.sim_backend:SimController",
-    "serial": "twin.control.serial_backend:SerialController",
-}
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ def _setting(text: str) -> tuple[str, object]:
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``move`` subcommand."""
-    from twin.control.controller import BACKENDS
+    from twin.control.backends import BACKENDS
 
     p = subparsers.add_parser(
         "move",

@@ -38,9 +38,8 @@ def _weights_help() -> str:
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add the detector subcommands to the ``twin`` parser."""
-    from twin.detect.config import BOX_LOSSES, SCALES
+    from twin.detect.config import BOX_LOSSES, OPTIMIZERS, SCALES
     from twin.detect.presets import PRESETS
-    from twin.detect.train import OPTIMIZERS
 
     p = sub.add_parser(
         "train",

@@ -76,3 +76,7 @@ class ModelConfig:
         if unknown:
             raise ConfigError(f"unknown model config keys {sorted(unknown)}; valid keys: {sorted(known)}")
         return cls(**{**d, "names": tuple(d["names"])})
+
+
+#: Optimisers `twin train` offers (Adam is the paper's).
+OPTIMIZERS: tuple[str, ...] = ("adam", "sgd")

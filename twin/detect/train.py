@@ -26,14 +26,12 @@ from torch import nn
 
 from twin.detect.augment import AugmentConfig
 from twin.detect.checkpoint import read_checkpoint, save_checkpoint
-from twin.detect.config import BOX_LOSSES, ModelConfig
+from twin.detect.config import BOX_LOSSES, OPTIMIZERS, ModelConfig
 from twin.detect.data import DetectionDataset, collate, load_data_yaml
 from twin.detect.evaluate import EvalResult, evaluate
 from twin.detect.loss import YoloLoss
 from twin.detect.model import YOLOv5
 from twin.errors import ConfigError
-
-OPTIMIZERS = ("adam", "sgd")
 
 
 @dataclass(frozen=True)

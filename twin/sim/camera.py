@@ -7,6 +7,8 @@ geom ids. The GL context, MjrContext and MjvScene are made once and reused.
 
 from __future__ import annotations
 
+import contextlib
+
 import mujoco
 import numpy as np
 
@@ -148,10 +150,8 @@ class SimCamera(Camera):
             self._gl.free()
 
     def __del__(self) -> None:
-        try:
+        with contextlib.suppress(Exception):  # at interpreter exit EGL may already be torn down
             self.close()
-        except Exception:  # noqa: BLE001 - at interpreter exit EGL may already be torn down
-            pass
 
     # ---- internals ----------------------------------------------------------------------------
 
