@@ -12,18 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
+from twin.cli_args import int_at_least
 from twin.errors import TwinError
 from twin.scene.catalog import PART_CLASSES
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {value}")
-    return value
 
 
 def _seed(text: str) -> int:
@@ -103,7 +94,7 @@ def build_parser() -> argparse.ArgumentParser:
         "camera.json and parts.json.",
     )
     p.add_argument("--seed", type=_seed, default=0, help="random seed (integer, default 0)")
-    p.add_argument("--parts", type=_positive_int, default=6, help="number of parts to drop (default 6)")
+    p.add_argument("--parts", type=int_at_least(0), default=6, help="number of parts to drop (default 6)")
     p.add_argument(
         "--classes",
         nargs="+",

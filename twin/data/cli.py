@@ -5,16 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from twin.cli_args import whole_number
 from twin.errors import ConfigError
 from twin.scene.catalog import PART_CLASSES
 from twin.scene.randomize import RANDOMIZERS
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
 
 
 def _float(text: str) -> float:
@@ -82,23 +76,27 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "same command resumes; 'twin dataset stats DIR' plots statistics; 'twin dataset merge' joins shards.",
     )
     p.add_argument("--out", type=Path, help="output folder (new, empty, or this dataset to resume)")
-    p.add_argument("--num", type=_int, help="number of images (>= 1)")
-    p.add_argument("--seed", type=_int, default=0, help="random seed (default 0)")
+    p.add_argument("--num", type=whole_number, help="number of images (>= 1)")
+    p.add_argument("--seed", type=whole_number, default=0, help="random seed (default 0)")
     p.add_argument("--split", default="4:1:1", help="train:val:test ratio (default 4:1:1)")
     p.add_argument(
         "--classes", nargs="+", metavar="CLASS", help=f"part classes to use (default all): {', '.join(PART_CLASSES)}"
     )
-    p.add_argument("--workers", type=_int, help="renderer processes (default: all cores)")
+    p.add_argument("--workers", type=whole_number, help="renderer processes (default: all cores)")
     p.add_argument("--shard", metavar="I/N", help="make only shard I of N (0-based); merge shards with 'merge'")
-    p.add_argument("--views-per-scene", type=_int, default=4, help="images per settled pile (default 4)")
-    p.add_argument("--max-parts", type=_int, default=15, help="most parts in an image (default 15)")
-    p.add_argument("--min-parts", type=_int, default=1, help="fewest parts in a non-empty image (default 1)")
-    p.add_argument("--max-distractors", type=_int, default=4, help="most distractor objects in an image (default 4)")
+    p.add_argument("--views-per-scene", type=whole_number, default=4, help="images per settled pile (default 4)")
+    p.add_argument("--max-parts", type=whole_number, default=15, help="most parts in an image (default 15)")
+    p.add_argument("--min-parts", type=whole_number, default=1, help="fewest parts in a non-empty image (default 1)")
+    p.add_argument(
+        "--max-distractors", type=whole_number, default=4, help="most distractor objects in an image (default 4)"
+    )
     p.add_argument(
         "--min-visible", type=_float, default=0.15, help="label instances at least this visible (default 0.15)"
     )
-    p.add_argument("--min-pixels", type=_int, default=20, help="label instances with at least this many pixels")
-    p.add_argument("--min-box-side", type=_int, default=3, help="label instances whose box sides are >= this [px]")
+    p.add_argument("--min-pixels", type=whole_number, default=20, help="label instances with at least this many pixels")
+    p.add_argument(
+        "--min-box-side", type=whole_number, default=3, help="label instances whose box sides are >= this [px]"
+    )
     p.add_argument(
         "--no-randomize",
         nargs="+",
@@ -112,7 +110,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--masks", action="store_true", help="also write 16-bit instance masks (instance index + 1)")
     p.add_argument("--rerun", type=Path, metavar="FILE", help="log a sample of images with their boxes to an .rrd")
-    p.add_argument("--rerun-count", type=_int, default=16, help="images in the rerun sample (default 16)")
+    p.add_argument("--rerun-count", type=whole_number, default=16, help="images in the rerun sample (default 16)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", type=Path, metavar="FILE", help="write the summary here")
     p.set_defaults(func=cmd_generate)

@@ -7,19 +7,12 @@ import statistics
 import time
 from pathlib import Path
 
+from twin.cli_args import int_at_least
 from twin.errors import CheckpointError, ConfigError
 
+_positive = int_at_least(1)
+
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "yolov5s-i.pt"
-
-
-def _positive(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {v}")
-    return v
 
 
 def _fraction(text: str) -> float:

@@ -58,6 +58,20 @@ def check_fits(infos: Sequence[PartInfo], area: WorkArea) -> None:
         )
 
 
+def clear_spawn_height(
+    xy: np.ndarray, radius: float, placed: Sequence[tuple[np.ndarray, float]], floor: float
+) -> float:
+    """Lowest centre height [m] at ``xy`` for a sphere of ``radius`` that clears the table top ``floor`` and
+    every earlier (centre, radius) sphere in ``placed`` by SPAWN_CLEARANCE."""
+    z = floor + radius + SPAWN_CLEARANCE
+    for centre, r_other in placed:
+        reach = radius + r_other + SPAWN_CLEARANCE
+        d_xy = np.linalg.norm(xy - centre[:2])
+        if d_xy < reach:
+            z = max(z, centre[2] + np.sqrt(reach**2 - d_xy**2))
+    return float(z)
+
+
 def random_drop_poses(infos: Sequence[PartInfo], area: WorkArea, rng: np.random.Generator) -> list[np.ndarray]:
     """Spawn poses T_base_part (4x4) for the parts, in order, above the work area.
 
@@ -77,13 +91,7 @@ def random_drop_poses(infos: Sequence[PartInfo], area: WorkArea, rng: np.random.
                 rng.uniform(area.y_min + margin, area.y_max - margin),
             ]
         )
-        z = area.top + r + SPAWN_CLEARANCE
-        for centre, r_other in placed:
-            reach = r + r_other + SPAWN_CLEARANCE
-            d_xy = np.linalg.norm(xy - centre[:2])
-            if d_xy < reach:
-                z = max(z, centre[2] + np.sqrt(reach**2 - d_xy**2))
-        centre = np.array([xy[0], xy[1], z])
+        centre = np.array([xy[0], xy[1], clear_spawn_height(xy, r, placed, area.top)])
         placed.append((centre, r))
         poses.append(make_transform(random_rotation(rng), centre))
     return poses

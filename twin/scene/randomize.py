@@ -23,7 +23,7 @@ from twin.errors import ConfigError
 from twin.geometry import make_transform, mat_to_quat, quat_to_mat, random_rotation
 from twin.scene.catalog import PART_CLASSES, PartInfo, check_class
 from twin.scene.compose import CAMERA_NAME, build_cell_spec, part_prefix
-from twin.scene.placement import SPAWN_CLEARANCE
+from twin.scene.placement import clear_spawn_height
 
 #: Names of the switchable randomisers (``RandomizationConfig`` booleans of the same names).
 RANDOMIZERS: tuple[str, ...] = ("lights", "textures", "materials", "distractors", "camera", "sensor")
@@ -347,13 +347,7 @@ def drop_poses(infos: Sequence[PartInfo | float], area: SpawnArea, rng: np.rando
     for info in infos:
         r = info.bounding_radius if isinstance(info, PartInfo) else float(info)
         xy = np.array([rng.uniform(area.x_min, area.x_max), rng.uniform(area.y_min, area.y_max)])
-        z = r + SPAWN_CLEARANCE
-        for centre, r_other in placed:
-            reach = r + r_other + SPAWN_CLEARANCE
-            d_xy = np.linalg.norm(xy - centre[:2])
-            if d_xy < reach:
-                z = max(z, centre[2] + np.sqrt(reach**2 - d_xy**2))
-        centre = np.array([xy[0], xy[1], z])
+        centre = np.array([xy[0], xy[1], clear_spawn_height(xy, r, placed, 0.0)])
         placed.append((centre, r))
         poses.append(make_transform(random_rotation(rng), centre))
     return poses

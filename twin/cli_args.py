@@ -1,0 +1,27 @@
+"""Argument types shared by the ``twin`` subcommands (argparse ``type=`` callables with clear messages)."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Callable
+
+
+def whole_number(text: str) -> int:
+    """An integer, or an argparse error naming the bad text."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+
+
+def int_at_least(minimum: int) -> Callable[[str], int]:
+    """An argparse type for integers >= ``minimum``."""
+
+    def parse(text: str) -> int:
+        value = whole_number(text)
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"expected a number >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"int_at_least_{minimum}"  # argparse names the type in some messages
+    return parse
