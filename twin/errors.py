@@ -71,3 +71,7 @@ class CabinetFaultError(MotionError):
 
 class CheckpointError(TwinError):
     """A detector checkpoint is missing, corrupt, or does not fit the data (class count, names)."""
+
+
+class CameraError(TwinError):
+    """The camera returned no frame, an empty frame, or a frame of another size than it announced."""

@@ -89,53 +89,54 @@
               resolution="640 480" sensorsize="0.00384 0.00288" focalpixel="612 611" principalpixel="5.5 1.5"/>
     </body>
 
-    <!-- Six sorting bins, one per part class: 16 x 16 cm inside, 8 cm deep. -->
-    <body name="bin_screwdriver" pos="0.22 -0.47 0">
-      <geom class="bin" size="0.085 0.085 0.004" pos="0 0 0.004"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 -0.081 0.04"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 0.081 0.04" material="label_screwdriver"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="-0.081 0 0.04"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="0.081 0 0.04"/>
+    <!-- Six sorting bins, one per part class: 19.4 x 19.4 cm inside, 9 cm deep (the 13 cm six-port
+         valve fits with room to spare). The labelled wall faces the work area. -->
+    <body name="bin_screwdriver" pos="0.20 -0.47 0">
+      <geom class="bin" size="0.105 0.105 0.004" pos="0 0 0.004"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 -0.101 0.045"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 0.101 0.045" material="label_screwdriver"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="-0.101 0 0.045"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="0.101 0 0.045"/>
       <site name="bin_screwdriver" pos="0 0 0.008" size="0.01" group="5"/>
     </body>
     <body name="bin_valve" pos="0.42 -0.47 0">
-      <geom class="bin" size="0.085 0.085 0.004" pos="0 0 0.004"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 -0.081 0.04"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 0.081 0.04" material="label_valve"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="-0.081 0 0.04"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="0.081 0 0.04"/>
+      <geom class="bin" size="0.105 0.105 0.004" pos="0 0 0.004"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 -0.101 0.045"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 0.101 0.045" material="label_valve"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="-0.101 0 0.045"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="0.101 0 0.045"/>
       <site name="bin_valve" pos="0 0 0.008" size="0.01" group="5"/>
     </body>
-    <body name="bin_tee_valve" pos="0.62 -0.47 0">
-      <geom class="bin" size="0.085 0.085 0.004" pos="0 0 0.004"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 -0.081 0.04"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 0.081 0.04" material="label_tee_valve"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="-0.081 0 0.04"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="0.081 0 0.04"/>
+    <body name="bin_tee_valve" pos="0.64 -0.47 0">
+      <geom class="bin" size="0.105 0.105 0.004" pos="0 0 0.004"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 -0.101 0.045"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 0.101 0.045" material="label_tee_valve"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="-0.101 0 0.045"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="0.101 0 0.045"/>
       <site name="bin_tee_valve" pos="0 0 0.008" size="0.01" group="5"/>
     </body>
-    <body name="bin_elbow" pos="0.22 0.47 0">
-      <geom class="bin" size="0.085 0.085 0.004" pos="0 0 0.004"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 -0.081 0.04" material="label_elbow"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 0.081 0.04"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="-0.081 0 0.04"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="0.081 0 0.04"/>
+    <body name="bin_elbow" pos="0.20 0.47 0">
+      <geom class="bin" size="0.105 0.105 0.004" pos="0 0 0.004"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 -0.101 0.045" material="label_elbow"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 0.101 0.045"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="-0.101 0 0.045"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="0.101 0 0.045"/>
       <site name="bin_elbow" pos="0 0 0.008" size="0.01" group="5"/>
     </body>
     <body name="bin_six_port_valve" pos="0.42 0.47 0">
-      <geom class="bin" size="0.085 0.085 0.004" pos="0 0 0.004"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 -0.081 0.04" material="label_six_port_valve"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 0.081 0.04"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="-0.081 0 0.04"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="0.081 0 0.04"/>
+      <geom class="bin" size="0.105 0.105 0.004" pos="0 0 0.004"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 -0.101 0.045" material="label_six_port_valve"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 0.101 0.045"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="-0.101 0 0.045"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="0.101 0 0.045"/>
       <site name="bin_six_port_valve" pos="0 0 0.008" size="0.01" group="5"/>
     </body>
-    <body name="bin_flange_coupling" pos="0.62 0.47 0">
-      <geom class="bin" size="0.085 0.085 0.004" pos="0 0 0.004"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 -0.081 0.04" material="label_flange_coupling"/>
-      <geom class="bin" size="0.085 0.004 0.04" pos="0 0.081 0.04"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="-0.081 0 0.04"/>
-      <geom class="bin" size="0.004 0.077 0.04" pos="0.081 0 0.04"/>
+    <body name="bin_flange_coupling" pos="0.64 0.47 0">
+      <geom class="bin" size="0.105 0.105 0.004" pos="0 0 0.004"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 -0.101 0.045" material="label_flange_coupling"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 0.101 0.045"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="-0.101 0 0.045"/>
+      <geom class="bin" size="0.004 0.097 0.045" pos="0.101 0 0.045"/>
       <site name="bin_flange_coupling" pos="0 0 0.008" size="0.01" group="5"/>
     </body>
   </worldbody>

@@ -22,34 +22,41 @@ def _noise(args: argparse.Namespace):
     )
 
 
-def cmd_handeye(args: argparse.Namespace) -> dict:
+def calibrate_handeye_sim(*, poses: int = 12, method: str = "REFINED", seed: int = 0, noise=None):
+    """Hand-eye calibration of the simulated cell (empty table) through the Controller and Camera.
+
+    Returns:
+        (record, samples, results, T_truth): the CalibrationRecord of ``method``, the samples, every
+        method's result and the true camera pose (for the error figures only).
+    """
     from twin.calib.handeye import ALL_METHODS, REFINED, pose_error
     from twin.calib.planner import CalibrationPlanner
-    from twin.calib.procedure import collect_handeye_samples, run_handeye
-    from twin.calib.store import CalibrationRecord, save_calibration
+    from twin.calib.procedure import CalibrationNoise, collect_handeye_samples, run_handeye
+    from twin.calib.store import CalibrationRecord
     from twin.control.sim_backend import SimController
     from twin.errors import CalibrationError
     from twin.scene.compose import compile_cell
     from twin.sim.camera import SimCamera
     from twin.sim.cell import SimCell
 
-    method = args.method.upper()
+    method = method.upper()
     if method not in ALL_METHODS + (REFINED,):
-        raise CalibrationError(f"unknown hand-eye method {args.method!r}; valid: {', '.join(ALL_METHODS + (REFINED,))}")
+        raise CalibrationError(f"unknown hand-eye method {method!r}; valid: {', '.join(ALL_METHODS + (REFINED,))}")
+    noise = noise if noise is not None else CalibrationNoise()
     sim = SimCell(compile_cell([]))
     with SimCamera(sim, segmentation=False) as cam, SimController(sim=sim) as controller:
         T_truth = cam.T_base_camera
-        poses = CalibrationPlanner(sim, cam.intrinsics, T_truth).plan(args.poses, seed=args.seed)
+        planned = CalibrationPlanner(sim, cam.intrinsics, T_truth).plan(poses, seed=seed)
         length = float(sim.model.numeric("gripper/marker_length").data[0])
         marker_id = int(sim.model.numeric("gripper/marker_id").data[0])
         samples = collect_handeye_samples(
             controller,
             cam,
-            poses,
+            planned,
             marker_id=marker_id,
             marker_length=length,
-            noise=_noise(args),
-            rng=np.random.default_rng(args.seed),
+            noise=noise,
+            rng=np.random.default_rng(seed),
         )
         results = run_handeye(samples)
         controller.home()
@@ -82,17 +89,27 @@ def cmd_handeye(args: argparse.Namespace) -> dict:
             "joints": samples.joints,
             "rejected": samples.rejected,
         },
-        extra={"methods": per_method, "noise": vars(_noise(args)), "seed": args.seed},
+        extra={"methods": per_method, "noise": vars(noise), "seed": seed},
+    )
+    return record, samples, results, T_truth
+
+
+def cmd_handeye(args: argparse.Namespace) -> dict:
+    from twin.calib.store import save_calibration
+
+    record, samples, results, T_truth = calibrate_handeye_sim(
+        poses=args.poses, method=args.method, seed=args.seed, noise=_noise(args)
     )
     save_calibration(args.out, record, force=args.force)
     if args.rerun:
         from twin.viz.calib import log_handeye
 
         log_handeye(args.rerun, samples, results, T_truth)
+    per_method = record.extra["methods"]
     return {
         "command": "calibrate handeye",
         "out": str(args.out),
-        "method": method,
+        "method": record.method,
         "samples": len(samples.T_base_flange),
         "rejected": [f"pose {i}: {why}" for i, why in samples.rejected],
         "methods": {

@@ -8,6 +8,7 @@ geom ids. The GL context, MjrContext and MjvScene are made once and reused.
 from __future__ import annotations
 
 import contextlib
+import threading
 
 import mujoco
 import numpy as np
@@ -56,6 +57,8 @@ class SimCamera(Camera):
         camera: Name or id of the model camera.
         depth_noise: Optional D435-like depth noise model applied to every depth image.
         segmentation: Render the instance segmentation pass.
+        lock: Held while a capture reads the simulation state, when another thread steps it (the
+            cabinet emulator's lock); None when the caller's thread owns the simulation.
     """
 
     def __init__(
@@ -65,8 +68,10 @@ class SimCamera(Camera):
         *,
         depth_noise: DepthNoise | None = None,
         segmentation: bool = True,
+        lock: threading.RLock | threading.Lock | None = None,
     ):
         self.cell = cell
+        self._lock = lock if lock is not None else contextlib.nullcontext()
         model = cell.model
         self.camera_id = model.camera(camera).id
         self._intrinsics = camera_intrinsics(model, self.camera_id)
@@ -127,17 +132,17 @@ class SimCamera(Camera):
         Args:
             rng: Generator for the depth noise (a fresh default_rng(0) when None and noise is on).
         """
-        self._update()
-        mujoco.mjr_render(self._rect, self._scene, self._con)
-        mujoco.mjr_readPixels(self._rgb, self._zbuf, self._rect, self._con)
+        with self._lock:
+            self._update()
+            mujoco.mjr_render(self._rect, self._scene, self._con)
+            mujoco.mjr_readPixels(self._rgb, self._zbuf, self._rect, self._con)
+            seg = self._render_segmentation() if self.segmentation else None
+            timestamp = float(self.cell.data.time)
         rgb = self._rgb[::-1].copy()  # OpenGL rows run bottom-up
         depth = self._metric_depth(self._zbuf[::-1])
         if self.depth_noise is not None:
             depth = self.depth_noise.apply(depth, rng if rng is not None else np.random.default_rng(0))
-        seg = self._render_segmentation() if self.segmentation else None
-        return Frame(
-            rgb=rgb, depth=depth, intrinsics=self._intrinsics, timestamp=float(self.cell.data.time), segmentation=seg
-        )
+        return Frame(rgb=rgb, depth=depth, intrinsics=self._intrinsics, timestamp=timestamp, segmentation=seg)
 
     def close(self) -> None:
         """Free the GL resources (idempotent). Runs on garbage collection too: an MjrContext freed

@@ -1,0 +1,655 @@
+"""The sorting loop: capture -> detect -> localise -> choose a part -> grasp -> pick -> verify -> place.
+
+:class:`SortingCell` runs one episode on any Controller and any Camera: the simulated cell, the serial
+cabinet emulator or a real cell. It sees the world only through them (colour, depth, joints, gripper
+opening); ground truth never reaches a decision. Observers (:class:`EpisodeObserver`) watch every
+frame, plan and outcome: the rerun logger, the progress line, and in simulation the truth that scores
+the episode.
+
+One pick:
+
+1. From the observe pose (the arm out of the camera's view of the table) take a frame, detect, and
+   localise every detection with depth and the hand-eye calibration. Detections of classes the cell
+   has no bin for, outside the pick region (in a bin, off the table) or with no foreground are ignored.
+2. Choose a part: confident detections only (score >= ``pick_confidence``; below it the class is too
+   uncertain to sort), least covered by other boxes first, then the highest first (a part lying on
+   another comes off before it), then the most confident. The first whose height map holds a free,
+   valid grasp and whose pick motion is reachable is taken; the others are reported and retried from
+   the next frame.
+3. Approach above the grasp, open to the planned opening, descend on a straight line, close with the
+   grip force, and check the fingers stopped on something (opening >= ``min_held_opening``). A miss opens,
+   lifts and counts a failed attempt for that spot.
+4. Lift, check the part is still held, move over the bin of its class, check again, release.
+5. Back to the observe pose and re-capture (the scene changed).
+
+The episode ends when no detection is left on the table, when only parts the cell cannot sort are left
+(unreachable, no free grasp, unsure class, too many failed attempts), after ``max_failures`` failed
+picks in a row, after ``max_picks``, or when ``stop()`` is called (from another thread or a signal
+handler). On an error of the controller or camera the arm is stopped and the error is re-raised after
+the episode's record so far has been handed to the observers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from twin.camera import Camera, Frame
+from twin.cell.grasp import Grasp, GraspPlanner
+from twin.cell.layout import CellLayout
+from twin.cell.perception import PartView, Perception
+from twin.control.controller import Controller
+from twin.control.ik import ArmIK, top_down_pose
+from twin.control.motions import plan_pick, solve_or_raise
+from twin.control.trajectory import plan_joint_move
+from twin.errors import CameraError, MotionError, SafetyLimitError, TwinError, UnreachableError
+from twin.geometry import rotation_about_z
+from twin.sim.grasp_trial import READY_QPOS
+
+#: Height [m] the empty gripper rises straight up after releasing a part, before it moves on.
+RETREAT_HEIGHT = 0.06
+#: Joint tolerances [rad] at which a motion counts as arrived: descents, and moves through free space.
+ARRIVE_TOLERANCE = 5e-3
+FREE_TOLERANCE = 2e-2
+#: Longest a held part is assumed to hang below the TCP [m] when choosing the release height.
+MAX_HANG = 0.09
+#: Outcomes of one pick attempt.
+PLACED, SET_ASIDE, MISSED, DROPPED = "placed", "set_aside", "missed", "dropped"
+
+
+@dataclass(frozen=True)
+class CellConfig:
+    """Settings of the sorting loop.
+
+    Attributes:
+        pick_confidence: Lowest detection score whose class is trusted for sorting.
+        grip_force: Squeeze force per finger [N].
+        min_held_opening: Finger opening [m] below which the gripper holds nothing.
+        approach_clearance: Height [m] of the approach / lift point above the grasp.
+        speed: Fraction (0, 1] of the arm's joint limits used for motions.
+        holding_speed: The fraction used while a part is held (gentler on the grip).
+        tcp_speed: TCP speed [m/s] on the straight descents and lifts.
+        max_picks: Pick attempts after which the episode stops.
+        max_failures: Failed picks in a row after which the episode stops.
+        max_attempts_per_part: Failed picks at one spot after which that part is left.
+        max_set_asides: Times an unsure part is set aside on its own before it is left on the table.
+        same_spot: Distance [m] within which two observations are the same part.
+        settle_time: Time [s] the gripper is given to open or close.
+    """
+
+    pick_confidence: float = 0.7
+    grip_force: float = 40.0
+    min_held_opening: float = 0.004
+    approach_clearance: float = 0.08
+    speed: float = 1.0
+    holding_speed: float = 0.8
+    tcp_speed: float = 0.5
+    max_picks: int = 60
+    max_failures: int = 5
+    max_attempts_per_part: int = 3
+    same_spot: float = 0.02
+    settle_time: float = 0.4
+    max_set_asides: int = 2
+
+    def __post_init__(self):
+        checks = {
+            "pick_confidence": 0.0 <= self.pick_confidence <= 1.0,
+            "grip_force": self.grip_force > 0,
+            "speed": 0.0 < self.speed <= 1.0,
+            "holding_speed": 0.0 < self.holding_speed <= 1.0,
+            "max_picks": self.max_picks >= 1,
+            "max_failures": self.max_failures >= 1,
+            "max_attempts_per_part": self.max_attempts_per_part >= 1,
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            from twin.errors import ConfigError
+
+            raise ConfigError(
+                f"cell setting {bad[0]} = {getattr(self, bad[0])!r} is out of range "
+                "(pick_confidence in [0, 1], grip_force > 0, speed in (0, 1], counts >= 1)"
+            )
+
+
+@dataclass
+class PickRecord:
+    """One pick attempt.
+
+    Attributes:
+        index: Attempt number in the episode (0-based).
+        frame: Index of the frame the part was chosen in.
+        cls: Detected class (the bin it was meant for).
+        score: Detection score.
+        position: Localised part position [m] (base frame).
+        grasp: The grasp used.
+        outcome: "placed", "set_aside" (an unsure part put down alone on the table), "missed" or "dropped".
+        stage: Where a failure showed ("close", "lift", "transfer"), None when placed.
+        held_opening: Finger opening [m] measured after closing.
+        sim_time: Backend clock time [s] the attempt took (arm moves and gripper).
+        wall_time: Wall-clock time [s] of the attempt, perception of its frame included.
+        set_aside_to: Where an unsure part is put down [m] (None when it goes to a bin).
+    """
+
+    index: int
+    frame: int
+    cls: str
+    score: float
+    position: np.ndarray
+    grasp: Grasp
+    outcome: str = PLACED
+    stage: str | None = None
+    held_opening: float = 0.0
+    sim_time: float = 0.0
+    wall_time: float = 0.0
+    set_aside_to: np.ndarray | None = None
+
+    def to_dict(self) -> dict:
+        return {
+            "index": self.index,
+            "frame": self.frame,
+            "class": self.cls,
+            "score": round(self.score, 3),
+            "position_mm": [round(float(v) * 1000, 1) for v in self.position],
+            "grasp": self.grasp.to_dict(),
+            "outcome": self.outcome,
+            "stage": self.stage,
+            "held_opening_mm": round(self.held_opening * 1000, 1),
+            "sim_time_s": round(self.sim_time, 3),
+            "wall_time_s": round(self.wall_time, 3),
+            "set_aside_to_mm": None
+            if self.set_aside_to is None
+            else [round(float(v) * 1000, 1) for v in self.set_aside_to],
+        }
+
+
+@dataclass
+class EpisodeRecord:
+    """What happened in one episode (decisions and measurements only, no ground truth).
+
+    Attributes:
+        picks: Every pick attempt in order.
+        stop_reason: Why the episode ended.
+        left: Parts seen but not sorted at the end, with the reason (class, position_mm, why).
+        frames: Frames captured.
+        ignored: Detections ignored, counted by reason (unknown class, outside the pick region, ...).
+        sim_time: Backend clock time [s] of the whole episode.
+        wall_time: Wall-clock time [s] of the whole episode.
+        error: The error that ended it, if one did.
+    """
+
+    picks: list[PickRecord] = field(default_factory=list)
+    stop_reason: str = ""
+    left: list[dict] = field(default_factory=list)
+    frames: int = 0
+    ignored: dict[str, int] = field(default_factory=dict)
+    sim_time: float = 0.0
+    wall_time: float = 0.0
+    error: str | None = None
+
+    @property
+    def placed(self) -> int:
+        return sum(p.outcome == PLACED for p in self.picks)
+
+    def to_dict(self) -> dict:
+        return {
+            "picks": [p.to_dict() for p in self.picks],
+            "placed": self.placed,
+            "attempts": len(self.picks),
+            "stop_reason": self.stop_reason,
+            "left": self.left,
+            "frames": self.frames,
+            "ignored": dict(self.ignored),
+            "sim_time_s": round(self.sim_time, 3),
+            "wall_time_s": round(self.wall_time, 3),
+            "error": self.error,
+        }
+
+
+class EpisodeObserver:
+    """Hooks called by :class:`SortingCell`; every method is optional (no-op by default)."""
+
+    def on_frame(self, index: int, frame: Frame, views: list[PartView]) -> None:
+        """A frame was captured and its detections localised (``views``: those considered for picking)."""
+
+    def on_plan(self, record: PickRecord) -> None:
+        """A part was chosen and its pick is about to run."""
+
+    def on_motion(self, name: str, controller: Controller) -> None:
+        """A motion segment (``approach``, ``descend``, ``close``, ``lift``, ``transfer``, ``release``,
+        ``retreat``, ``observe``) has just finished."""
+
+    def on_pick(self, record: PickRecord) -> None:
+        """A pick attempt ended (``record.outcome``)."""
+
+    def on_end(self, record: EpisodeRecord) -> None:
+        """The episode ended (also after an error)."""
+
+
+class SortingCell:
+    """The sorting loop on a controller (connected) and a camera.
+
+    Args:
+        controller: A connected Controller (any backend).
+        camera: The RGB-D camera (depth aligned to colour).
+        detector: Anything with ``detect(rgb) -> list[Detection]`` (Detector, OnnxDetector).
+        perception: Localisation with the cell's calibration.
+        layout: Pick region and bins.
+        config: Loop settings.
+        observers: Receivers of frames, plans and outcomes.
+        ik: A reusable IK solver.
+    """
+
+    def __init__(
+        self,
+        controller: Controller,
+        camera: Camera,
+        detector,
+        perception: Perception,
+        layout: CellLayout,
+        config: CellConfig | None = None,
+        *,
+        observers: list[EpisodeObserver] | tuple[EpisodeObserver, ...] = (),
+        ik: ArmIK | None = None,
+    ):
+        self.controller = controller
+        self.camera = camera
+        self.detector = detector
+        self.perception = perception
+        self.layout = layout
+        self.config = config or CellConfig()
+        self.observers = list(observers)
+        self.ik = ik or ArmIK()
+        self.planner = GraspPlanner()
+        self._stop = threading.Event()
+        self._q_observe: np.ndarray | None = None
+        self._placed_per_bin: dict[str, int] = {}
+        self._last_frame: Frame | None = None
+
+    def stop(self) -> None:
+        """Ask the loop to end after the current pick (thread and signal safe)."""
+        self._stop.set()
+
+    # ---- the episode --------------------------------------------------------------------------
+
+    def run(self) -> EpisodeRecord:
+        """Sort until the table is clear or another stop condition holds; returns the episode record."""
+        cfg = self.config
+        rec = EpisodeRecord()
+        t_wall0, t_sim0 = time.perf_counter(), self._clock()
+        failed = SpotCounter(cfg.same_spot)  # failed picks per spot
+        set_aside = SpotCounter(cfg.same_spot)  # set-asides of unsure parts per spot they were put down
+        failures = 0
+        try:
+            self.controller.open_gripper()
+            self._move_to_observe()
+            while True:
+                if self._stop.is_set():
+                    rec.stop_reason = "stopped on request"
+                    break
+                if len(rec.picks) >= cfg.max_picks:
+                    rec.stop_reason = f"reached {cfg.max_picks} pick attempts"
+                    break
+                t_frame = time.perf_counter()
+                self._last_frame, views = self._perceive(rec)
+                chosen, left = self._choose(views, failed, set_aside)
+                if chosen is None:
+                    rec.left = left
+                    rec.stop_reason = "table clear" if not left else f"{len(left)} part(s) left that cannot be sorted"
+                    break
+                view, grasp, plan, spot = chosen
+                pick = PickRecord(
+                    len(rec.picks),
+                    rec.frames - 1,
+                    view.detection.class_name,
+                    view.detection.score,
+                    view.position,
+                    grasp,
+                    set_aside_to=spot,
+                )
+                for o in self.observers:
+                    o.on_plan(pick)
+                t_sim = self._clock()
+                self._pick_and_place(pick, plan)
+                pick.sim_time = self._clock() - t_sim
+                pick.wall_time = time.perf_counter() - t_frame
+                rec.picks.append(pick)
+                for o in self.observers:
+                    o.on_pick(pick)
+                if pick.outcome in (PLACED, SET_ASIDE):
+                    failures = 0
+                    if pick.outcome == SET_ASIDE:
+                        set_aside.add(spot, set_aside.count(view.position) + 1)
+                else:
+                    failures += 1
+                    failed.add(view.position)
+                    if failures >= cfg.max_failures:
+                        rec.stop_reason = f"{failures} failed picks in a row"
+                        break
+        except (MotionError, CameraError) as exc:
+            rec.error = f"{type(exc).__name__}: {exc}"
+            rec.stop_reason = "error"
+            self._halt()
+            raise
+        finally:
+            rec.sim_time = self._clock() - t_sim0
+            rec.wall_time = time.perf_counter() - t_wall0
+            for o in self.observers:
+                o.on_end(rec)
+        return rec
+
+    # ---- perception and choice ----------------------------------------------------------------
+
+    def _perceive(self, rec: EpisodeRecord) -> tuple[Frame, list[PartView]]:
+        frame = self.camera.capture()
+        _check_frame(frame, self.camera)
+        index = rec.frames
+        rec.frames += 1
+        # decisions see what a real camera delivers: no segmentation
+        seen = dataclasses.replace(frame, segmentation=None)
+        detections = self.detector.detect(seen.rgb)
+        known = []
+        for d in detections:
+            if d.class_name in self.layout.bins:
+                known.append(d)
+            else:
+                _bump(rec.ignored, f"class without a bin ({d.class_name})")
+        views = []
+        for v in self.perception.localise(seen, known):
+            if v.height_map is None:
+                _bump(rec.ignored, "no part under the box (no depth above the table)")
+            elif not self.layout.in_pick_region(v.position):
+                _bump(rec.ignored, "outside the pick region")
+            else:
+                views.append(v)
+        for o in self.observers:
+            o.on_frame(index, frame, views)
+        return seen, views
+
+    def _choose(self, views: list[PartView], failed: SpotCounter, set_aside: SpotCounter):
+        """The part to handle next as (view, grasp, pick plan, set-aside spot or None), or None, and the
+        reasons the parts not chosen cannot be handled now.
+
+        Confident parts go to their bins. Only when none of them can be picked are unsure ones set
+        aside: picked and put down alone on a free spot of the table, where the next frame sees them
+        without neighbours (the detector is surest about a part on its own).
+        """
+        cfg = self.config
+        left, sure, unsure = [], [], []
+        for v in views:
+            tried = failed.count(v.position)
+            if tried >= cfg.max_attempts_per_part:
+                left.append(_left(v, f"{tried} failed attempts"))
+            elif v.detection.score >= cfg.pick_confidence:
+                sure.append(v)
+            elif set_aside.count(v.position) >= cfg.max_set_asides:
+                left.append(_left(v, f"class uncertain (score {v.detection.score:.2f} < {cfg.pick_confidence})"))
+            else:
+                unsure.append(v)
+
+        def priority(v: PartView):
+            # least covered, then highest (a part on a pile comes off first), then surest
+            return (round(v.overlap / 0.25), -round(v.position[2] / 0.01), -v.detection.score)
+
+        q = self.controller.read_joints()
+        for group, setting_aside in ((sorted(sure, key=priority), False), (sorted(unsure, key=priority), True)):
+            for v in group:
+                grasp = self.planner.plan(v.height_map, v.detection.class_name, self.layout.table_height)
+                if grasp is None:
+                    left.append(_left(v, "no free grasp"))
+                    continue
+                spot = None
+                if setting_aside:
+                    spot = self.perception.free_spot(self._last_frame, self.layout, exclude=v.position)
+                    if spot is None:
+                        left.append(_left(v, "class uncertain and no free spot to set it aside"))
+                        continue
+                try:
+                    plan = plan_pick(
+                        self.ik,
+                        q,
+                        self._nearest_yaw(grasp.T_base_tcp, q),
+                        self.controller.limits,
+                        clearance=cfg.approach_clearance,
+                        speed=cfg.speed,
+                        tcp_speed=cfg.tcp_speed,
+                    )
+                except UnreachableError as exc:
+                    left.append(_left(v, f"unreachable: {exc}"))
+                    continue
+                return (v, grasp, plan, spot), left
+        return None, left
+
+    def _nearest_yaw(self, T: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """``T`` or ``T`` turned half a turn about the tool axis (same grasp), whichever the wrist reaches
+        with less rotation from the current tool yaw."""
+        T_now = self.ik.forward(q)
+        flipped = T.copy()
+        flipped[:3, :3] = T[:3, :3] @ rotation_about_z(np.pi)
+
+        def turn(Ta):
+            R = T_now[:3, :3].T @ Ta[:3, :3]
+            return abs(np.arctan2(R[1, 0], R[0, 0]))
+
+        return T if turn(T) <= turn(flipped) else flipped
+
+    # ---- motion -------------------------------------------------------------------------------
+
+    def _pick_and_place(self, pick: PickRecord, plan) -> None:
+        """Pick, verify, place (or set aside); whatever happened, end with open fingers where the camera
+        sees the table: over a bin row already, or at the observe pose."""
+        self._pick_and_place_steps(pick, plan)
+        if self.controller.read_gripper() < self.config.min_held_opening:
+            self.controller.open_gripper()
+        if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
+            self._move_to_observe()
+
+    def _pick_and_place_steps(self, pick: PickRecord, plan) -> None:
+        cfg, ctrl = self.config, self.controller
+        ctrl.open_gripper(pick.grasp.opening)
+        if not self._run("approach", plan.approach, may_block=True):
+            # the arm met something on the way (a part higher than the frame showed): stop and back off
+            pick.outcome, pick.stage = MISSED, "approach (blocked)"
+            ctrl.stop()
+            self._wait("stop", timeout=2.0, may_block=True)
+            self._run("observe", plan_joint_move_to(ctrl, plan.approach.start, 0.3))
+            return
+        if not self._run("descend", plan.descend, may_block=True):
+            # the fingers met something the height map did not show: back off, count a failed attempt
+            pick.outcome, pick.stage = MISSED, "descend (blocked)"
+            ctrl.stop()
+            self._wait("stop", timeout=2.0, may_block=True)
+            self._run("lift", plan_joint_move_to(ctrl, plan.descend.start, 0.3))
+            return
+        ctrl.close_gripper(cfg.grip_force)
+        # the fingers may keep creeping on a part that rolls between them: read the opening anyway
+        self._wait("close", timeout=cfg.settle_time + 1.0, may_block=True)
+        pick.held_opening = ctrl.read_gripper()
+        if pick.held_opening < cfg.min_held_opening:
+            pick.outcome, pick.stage = MISSED, "close"
+            ctrl.open_gripper(pick.grasp.opening)
+            self._run("lift", plan.lift)
+            return
+        self._run("lift", plan.lift)
+        if ctrl.read_gripper() < cfg.min_held_opening:
+            pick.outcome, pick.stage = DROPPED, "lift"
+            ctrl.open_gripper()
+            return
+        if pick.set_aside_to is not None:
+            T = plan.T_grasp.copy()
+            T[:2, 3] = pick.set_aside_to[:2]
+            T[2, 3] += 0.004  # the part was held this high above what it lay on: put it down just above
+            T_place = [T]
+        else:
+            bin_ = self.layout.bin_for(pick.cls)
+            filled = self._placed_per_bin.get(pick.cls, 0)
+            self._placed_per_bin[pick.cls] = filled + 1
+            # low over the bin (the held part's underside just clears the walls): a short fall, no bounce out
+            position = bin_.release_position(min(pick.grasp.height, MAX_HANG)) + bin_.release_offset(filled)
+            T_place = self._release_poses(position, plan.T_above)
+        self._place(pick, T_place)
+
+    def _place(self, pick: PickRecord, T_options: list[np.ndarray]) -> None:
+        """Carry the held part over the first reachable of ``T_options``, go straight down to it (a held
+        part stops swinging on the way), release, and rise straight up again (the part falls clear
+        instead of being swept along)."""
+        cfg, ctrl = self.config, self.controller
+        speed = cfg.holding_speed
+        place, why = None, ""
+        for T in T_options:
+            try:
+                place = plan_pick(
+                    self.ik,
+                    ctrl.read_joints(),
+                    T,
+                    ctrl.limits,
+                    clearance=RETREAT_HEIGHT,
+                    speed=speed,
+                    tcp_speed=cfg.tcp_speed,
+                )
+                break
+            except UnreachableError as exc:
+                why = str(exc)
+        if place is None:
+            raise MotionError(f"cannot reach the place pose for the {pick.cls} part: {why}")
+        self._run("transfer", place.approach, speed=speed)
+        if ctrl.read_gripper() < cfg.min_held_opening:
+            pick.outcome, pick.stage = DROPPED, "transfer"
+            return
+        arrived = self._run("descend", place.descend, may_block=True, speed=speed)
+        if not arrived:
+            ctrl.stop()  # something higher than expected under the part: release where the arm stopped
+            self._wait("stop", timeout=2.0, may_block=True)
+        pick.outcome = SET_ASIDE if pick.set_aside_to is not None else PLACED
+        ctrl.open_gripper(pick.grasp.opening if pick.set_aside_to is not None else None)
+        self._wait("release", may_block=True)
+        self._run("retreat", place.lift if arrived else plan_joint_move_to(ctrl, place.descend.start, 0.5))
+
+    def _release_poses(self, position: np.ndarray, T_held: np.ndarray) -> list[np.ndarray]:
+        """Tool poses over a bin, best first: the fingers' closing axis at 45 degrees to the bin's sides, so
+        the part's long axis (across the closing axis) lies along a diagonal, the longest line in the bin;
+        the four such yaws ordered by how far the wrist turns from the present yaw."""
+        closing = T_held[:2, 1]
+        now = np.arctan2(closing[1], closing[0])
+        diff = np.angle(np.exp(1j * (np.pi / 4 + np.arange(4) * np.pi / 2 - now)))
+        poses = []
+        for d in diff[np.argsort(np.abs(diff))]:
+            T = top_down_pose(position, 0.0)
+            # turn the tool about its axis from the held pose's yaw by d (keeps the wrist's sense)
+            T[:3, :3] = rotation_about_z(d) @ T_held[:3, :3]
+            poses.append(T)
+        return poses
+
+    def _move_to_observe(self) -> None:
+        ctrl = self.controller
+        if self._q_observe is None:
+            T = top_down_pose(self.layout.observe_position)
+            self._q_observe = solve_or_raise(self.ik, T, READY_QPOS, "observe").q
+        if np.max(np.abs(ctrl.read_joints() - self._q_observe)) < 1e-3:
+            return
+        self._run("observe", plan_joint_move_to(ctrl, self._q_observe, self.config.speed))
+
+    def _run(self, name: str, trajectory, *, may_block: bool = False, speed: float | None = None) -> bool:
+        """Execute ``trajectory`` and wait for it; False if it ``may_block`` and did not arrive.
+
+        Moves through free space (approach, transfer, retreat, observe) count as arrived within
+        FREE_TOLERANCE, so the next segment starts while the servos close the last millimetres; the
+        descents, where the fingers meet the part, wait for ARRIVE_TOLERANCE."""
+        try:
+            sent = self.controller.move_joints(trajectory, speed=self.config.speed if speed is None else speed)
+        except SafetyLimitError as exc:
+            raise MotionError(f"the {name} motion was refused by the safety layer: {exc}") from exc
+        timeout = sent.duration + (1.0 if may_block else 10.0)
+        tolerance = ARRIVE_TOLERANCE if name == "descend" else FREE_TOLERANCE
+        return self._wait(name, timeout=timeout, may_block=may_block, tolerance=tolerance)
+
+    def _wait(
+        self, name: str, timeout: float | None = None, *, may_block: bool = False, tolerance: float = 5e-3
+    ) -> bool:
+        ctrl = self.controller
+        timeout = timeout if timeout is not None else self.config.settle_time + 5.0
+        if not ctrl.wait_until_reached(timeout, tolerance=tolerance):
+            if may_block:
+                return False
+            raise MotionError(f"the arm did not finish the {name} motion in time; check the cabinet status")
+        for o in self.observers:
+            o.on_motion(name, ctrl)
+        return True
+
+    def _halt(self) -> None:
+        """Stop the arm where it is after an error (best effort: the link may be gone)."""
+        try:
+            if self.controller.is_connected:
+                self.controller.stop()
+        except TwinError:
+            pass
+
+    def _clock(self) -> float:
+        try:
+            return float(self.controller.status().time)
+        except TwinError:
+            return 0.0
+
+
+def _check_frame(frame: Frame | None, camera: Camera) -> None:
+    if frame is None or frame.rgb is None or frame.depth is None or frame.rgb.size == 0:
+        raise CameraError("the camera returned no frame; check its cable and that no other program holds it")
+    intr = camera.intrinsics
+    if frame.rgb.shape[:2] != (intr.height, intr.width) or frame.depth.shape != (intr.height, intr.width):
+        raise CameraError(
+            f"the camera returned a {frame.rgb.shape[1]}x{frame.rgb.shape[0]} frame, "
+            f"announced {intr.width}x{intr.height}"
+        )
+    if not np.any(frame.depth > 0):
+        raise CameraError("the camera's depth image is empty (no depth reading at all): check the depth stream")
+
+
+class SpotCounter:
+    """Counts per spot on the table [m]: observations within ``radius`` of a spot are the same part."""
+
+    def __init__(self, radius: float):
+        self.radius = radius
+        self._spots: list[tuple[np.ndarray, int]] = []
+
+    def count(self, position: np.ndarray) -> int:
+        near = [n for spot, n in self._spots if np.linalg.norm(spot[:2] - position[:2]) <= self.radius]
+        return max(near, default=0)
+
+    def add(self, position: np.ndarray, count: int | None = None) -> None:
+        """Count one more at ``position`` (or set the count there to ``count``)."""
+        new = self.count(position) + 1 if count is None else count
+        self._spots = [(s, n) for s, n in self._spots if np.linalg.norm(s[:2] - position[:2]) > self.radius]
+        self._spots.append((np.asarray(position, dtype=float), new))
+
+
+def plan_joint_move_to(controller: Controller, q_goal: np.ndarray, speed: float):
+    """A joint-space move from the measured joints to ``q_goal`` within the controller's limits."""
+    lim = controller.limits
+    return plan_joint_move(
+        controller.read_joints(), q_goal, lim.qd_max, lim.qdd_max, speed=speed, dt=lim.command_period
+    )
+
+
+def _left(view: PartView, why: str) -> dict:
+    return {
+        "class": view.detection.class_name,
+        "score": round(view.detection.score, 3),
+        "position_mm": [round(float(v) * 1000, 1) for v in view.position],
+        "why": why,
+    }
+
+
+def _bump(counts: dict[str, int], key: str) -> None:
+    counts[key] = counts.get(key, 0) + 1
+
+
+__all__ = [
+    "CellConfig",
+    "EpisodeObserver",
+    "EpisodeRecord",
+    "PickRecord",
+    "SortingCell",
+]

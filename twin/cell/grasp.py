@@ -1,0 +1,242 @@
+"""Top-down grasp poses from a part's height map: finger placements scored for collision and stability.
+
+The parallel gripper approaches straight down and closes along one horizontal axis. A candidate is a
+closing direction (every 15 degrees), a row across the part and a grasp height. Along that row, within
+the fingers' width, everything taller than the finger tips is an obstacle; the fingers close on the
+run of obstacle cells through the part, so that run must
+
+* belong to the detected part (a run that takes in a neighbour would squeeze both),
+* fit between the open fingers with clearance, and within the class rule's width range,
+* have free space beside it for both fingers (their thickness plus clearance, down to the tip height),
+* stand higher than the pad centre, so the pads squeeze the part and not just graze a lip,
+* rise to the pad centre at both ends, so the pads press on flanks, not on a surface sloping away,
+* leave the palm above the fingers clear of anything taller (a part on a pile next to it).
+
+Among valid candidates the planner takes the one nearest the part's centroid seen from above (least
+torque on the pads), then the one with the most pad contact, then the narrowest. Per-class rules keep
+the fingers where the shape demands: the screwdriver by its handle (not the 6 mm shaft), the elbow
+across the pipe (not across both legs of the L).
+
+Units: metres and radians; the grasp pose is ``T_base_tcp`` with the tool pointing down.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from twin.cell.perception import HeightMap
+from twin.control.ik import top_down_pose
+
+#: Gripper geometry [m] (assets/mjcf/gripper.xml): finger extent along the jaw, finger thickness along
+#: the closing axis, finger tips below the TCP, half height of the pads around the TCP, widest opening.
+FINGER_WIDTH = 0.024
+FINGER_THICKNESS = 0.012
+TIP_BELOW_TCP = 0.010
+PAD_HALF_HEIGHT = 0.0095
+MAX_OPENING = 0.09
+#: The palm (collision box of the gripper body): half extents along the jaw and along the closing axis,
+#: and the height of its underside above the TCP.
+PALM_HALF_JAW = 0.030
+PALM_HALF_CLOSING = 0.050
+PALM_ABOVE_TCP = 0.070
+#: Clearance [m] between an open finger and the part, and below the finger tips.
+CLEARANCE = 0.008
+TIP_CLEARANCE = 0.002
+#: Lowest TCP height above the table [m] (the tips stay 3 mm above it).
+MIN_GRASP_HEIGHT = 0.013
+#: The part's flanks under the pads must stand at least this close [m] to the pad centre's height:
+#: squeezing a surface that falls away below the pads (a dome, a tilted disc) pushes the part out.
+FLANK_TOLERANCE = 0.003
+#: Smallest share of a squeezed run that must be the detected part.
+MIN_PART_SHARE = 0.8
+#: Closing directions tried [rad] (the gripper is symmetric under a half turn).
+ANGLES = np.deg2rad(np.arange(0.0, 180.0, 15.0))
+
+
+@dataclass(frozen=True)
+class GraspRule:
+    """Width range [m] of what the fingers may close on, per class."""
+
+    min_width: float = 0.008
+    max_width: float = MAX_OPENING - 2 * CLEARANCE
+
+
+#: Shape-specific rules (others use the default).
+GRASP_RULES: dict[str, GraspRule] = {
+    "screwdriver": GraspRule(min_width=0.018),  # the handle, not the shaft
+    "elbow": GraspRule(max_width=0.045),  # across the pipe, not across the L
+}
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """A planned top-down grasp.
+
+    Attributes:
+        T_base_tcp: TCP pose at the grasp (4x4), tool down.
+        width: Width of the part across the fingers [m].
+        opening: Finger opening for the approach [m].
+        closing_angle: Direction of the closing axis in the base xy plane [rad].
+        height: TCP height above the table [m].
+        centroid_distance: Distance [m] from the part's centroid seen from above.
+        contact: Pad contact fraction in [0, 1] (how far the part reaches up the pads).
+    """
+
+    T_base_tcp: np.ndarray
+    width: float
+    opening: float
+    closing_angle: float
+    height: float
+    centroid_distance: float
+    contact: float
+
+    def to_dict(self) -> dict:
+        return {
+            "position_mm": [round(float(v) * 1000, 2) for v in self.T_base_tcp[:3, 3]],
+            "closing_angle_deg": round(float(np.degrees(self.closing_angle)), 1),
+            "width_mm": round(self.width * 1000, 1),
+            "opening_mm": round(self.opening * 1000, 1),
+            "height_mm": round(self.height * 1000, 1),
+            "centroid_distance_mm": round(self.centroid_distance * 1000, 1),
+            "contact": round(self.contact, 2),
+        }
+
+
+def gripper_yaw(closing_angle: float) -> float:
+    """Yaw [rad] of :func:`top_down_pose` whose finger closing axis points along ``closing_angle``."""
+    # top_down_pose flips y: the closing (gripper y) axis of yaw t is (sin t, -cos t)
+    return float(np.mod(closing_angle + np.pi / 2 + np.pi / 2, np.pi) - np.pi / 2)
+
+
+def _rotate(img: np.ndarray, angle: float, size: int, interp: int) -> np.ndarray:
+    """Resample ``img`` on a size x size grid whose columns run along ``angle`` (centres aligned)."""
+    h, w = img.shape
+    c, s = np.cos(angle), np.sin(angle)
+    cs, cd = np.array([(w - 1) / 2, (h - 1) / 2]), np.array([(size - 1) / 2] * 2)
+    R = np.array([[c, -s], [s, c]])
+    M = np.c_[R, cs - R @ cd]
+    return cv2.warpAffine(img, M, (size, size), flags=interp | cv2.WARP_INVERSE_MAP, borderValue=0)
+
+
+def _runs(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows, first and last columns of every run of True cells in each row of ``occ`` (R, C)."""
+    padded = np.pad(occ.astype(np.int8), ((0, 0), (1, 1)))
+    d = np.diff(padded, axis=1)
+    r_start, c_start = np.nonzero(d == 1)
+    _, c_end = np.nonzero(d == -1)
+    return r_start, c_start, c_end - 1
+
+
+class GraspPlanner:
+    """Searches a :class:`HeightMap` for the best top-down grasp of the part in it.
+
+    Args:
+        rules: Per-class width rules (defaults: :data:`GRASP_RULES`).
+    """
+
+    def __init__(self, rules: dict[str, GraspRule] | None = None):
+        self.rules = dict(GRASP_RULES if rules is None else rules)
+
+    def plan(self, hm: HeightMap, cls: str, table_height: float = 0.0) -> Grasp | None:
+        """The best grasp of the part in ``hm``, or None when no finger placement is free and valid."""
+        if not hm.part.any():
+            return None
+        rule = self.rules.get(cls, GraspRule())
+        top = hm.part_top
+        levels = sorted({max(MIN_GRASP_HEIGHT, round(z, 3)) for z in (top - 0.012, top - 0.02, 0.55 * top)})
+        levels = [z for z in levels if z <= top - 0.004]
+        if not levels:
+            return None
+        centroid = hm.part_centroid
+        size = int(np.ceil(np.hypot(*hm.heights.shape))) + 1
+        k = int(np.ceil(FINGER_WIDTH / 2 / hm.cell))  # strip half width in cells
+        strip = np.ones((2 * k + 1, 1), np.uint8)
+        palm = np.ones(
+            (2 * int(np.ceil(PALM_HALF_JAW / hm.cell)) + 1, 2 * int(np.ceil(PALM_HALF_CLOSING / hm.cell)) + 1), np.uint8
+        )
+        best_key, best = None, None
+        for angle in ANGLES:
+            heights = _rotate(hm.heights, angle, size, cv2.INTER_NEAREST)
+            part = _rotate(hm.part.astype(np.uint8), angle, size, cv2.INTER_NEAREST)
+            h_strip = cv2.dilate(heights, strip)  # highest point under the finger's width
+            part_strip = cv2.dilate(part, strip).astype(np.int32)
+            part_cum = np.pad(np.cumsum(part_strip, axis=1), ((0, 0), (1, 0)))
+            for z in levels:
+                cand = self._candidates(h_strip, part_cum, z, rule, hm.cell)
+                if cand is None:
+                    continue
+                rows, mids, widths, contact = cand
+                palm_hit = cv2.dilate((heights > z + PALM_ABOVE_TCP - CLEARANCE).astype(np.uint8), palm)
+                free = palm_hit[rows, np.round(mids).astype(int)] == 0
+                if not free.any():
+                    continue
+                rows, mids, widths, contact = rows[free], mids[free], widths[free], contact[free]
+                xy = self._unrotate(hm, angle, size, rows, mids)
+                dist = np.linalg.norm(xy - centroid, axis=1)
+                # nearest the centroid first (2 mm bins), then deepest between the fingers, pad contact, narrow
+                key = np.round(dist / 0.002) - (top - z) / 0.01 - contact * 0.5 + widths / 0.2
+                i = int(np.argmin(key))
+                if best_key is None or key[i] < best_key:
+                    best_key = key[i]
+                    best = (angle, z, xy[i], widths[i], contact[i], dist[i])
+        if best is None:
+            return None
+        angle, z, xy, width, contact, dist = best
+        T = top_down_pose([xy[0], xy[1], table_height + z], gripper_yaw(angle))
+        opening = min(MAX_OPENING, width + 2 * CLEARANCE)
+        return Grasp(T, float(width), float(opening), float(angle), float(z), float(dist), float(contact))
+
+    @staticmethod
+    def _candidates(h_strip, part_cum, z, rule, cell):
+        """Valid runs at TCP height ``z``: (rows, centre columns, widths [m], contact) or None."""
+        tip = z - TIP_BELOW_TCP - TIP_CLEARANCE
+        occ = h_strip > max(tip, 0.0)
+        rows, a, b = _runs(occ)
+        if len(rows) == 0:
+            return None
+        n_cols = occ.shape[1]
+        width = (b - a + 1) * cell
+        opening = np.minimum(MAX_OPENING, width + 2 * CLEARANCE)
+        need = np.ceil(((opening - width) / 2 + FINGER_THICKNESS) / cell).astype(int)
+        # free space beside the run for each finger: the previous / next run in the same row is far enough
+        same_prev = np.r_[False, rows[1:] == rows[:-1]]
+        same_next = np.r_[rows[:-1] == rows[1:], False]
+        prev_end = np.where(same_prev, np.r_[-1, b[:-1]], -1)
+        next_start = np.where(same_next, np.r_[a[1:], n_cols], n_cols)
+        free_left = (a - prev_end - 1 >= need) & (a - need >= 0)
+        free_right = (next_start - b - 1 >= need) & (b + need <= n_cols - 1)
+        share = (part_cum[rows, b + 1] - part_cum[rows, a]) / (b - a + 1)
+        flat = np.r_[h_strip.ravel(), 0.0]
+        run_top = np.maximum.reduceat(flat, np.c_[rows * n_cols + a, rows * n_cols + b + 1].ravel())[::2]
+        # the part's flanks where the pads land: the outermost two cells at each end
+        inner_a, inner_b = np.minimum(a + 1, b), np.maximum(b - 1, a)
+        flank = np.minimum(
+            np.maximum(flat[rows * n_cols + a], flat[rows * n_cols + inner_a]),
+            np.maximum(flat[rows * n_cols + b], flat[rows * n_cols + inner_b]),
+        )
+        ok = (
+            (width >= rule.min_width)
+            & (width <= rule.max_width)
+            & (opening <= MAX_OPENING)
+            & free_left
+            & free_right
+            & (share >= MIN_PART_SHARE)
+            & (run_top >= z + 0.002)
+            & (flank >= z - FLANK_TOLERANCE)
+        )
+        if not ok.any():
+            return None
+        contact = np.clip((run_top - (z - PAD_HALF_HEIGHT)) / (2 * PAD_HALF_HEIGHT), 0.0, 1.0)
+        return rows[ok], (a[ok] + b[ok]) / 2.0, width[ok], contact[ok]
+
+    @staticmethod
+    def _unrotate(hm: HeightMap, angle: float, size: int, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        h, w = hm.heights.shape
+        c, s = np.cos(angle), np.sin(angle)
+        du, dv = cols - (size - 1) / 2, rows - (size - 1) / 2
+        src_c = (w - 1) / 2 + c * du - s * dv
+        src_r = (h - 1) / 2 + s * du + c * dv
+        return hm.to_base_xy(src_r, src_c)

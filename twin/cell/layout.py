@@ -1,0 +1,168 @@
+"""Where things are in the sorting cell: the pick region on the table, the six bins, the observe pose.
+
+This is cell configuration, not ground truth: a real cell measures it once when the bins are bolted
+down. The simulated cell's values are read from the scene model (``assets/mjcf/scene.xml``), so the
+MJCF stays the single source; a real cell with another arrangement builds a :class:`CellLayout` by hand
+or from JSON (:meth:`CellLayout.from_json`).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from twin.errors import ConfigError
+from twin.scene.catalog import PART_CLASSES
+
+#: Height [m] of a released part's underside above the bin's walls.
+RELEASE_CLEARANCE = 0.02
+#: Lowest TCP height [m] above the table at which an arm over a bin row leaves the camera's view clear.
+CLEAR_HEIGHT = 0.15
+#: How far [m] the pick region reaches beyond the work area the parts are laid out in (parts roll).
+PICK_MARGIN = 0.10
+
+
+@dataclass(frozen=True)
+class Bin:
+    """One sorting bin.
+
+    Attributes:
+        cls: The part class it collects.
+        centre: (x, y, z) of the inside of its floor [m], base frame.
+        half_size: Inside half extents (x, y) [m].
+        wall_height: Height of the walls above the floor [m].
+    """
+
+    cls: str
+    centre: tuple[float, float, float]
+    half_size: tuple[float, float]
+    wall_height: float = 0.08
+
+    def contains(self, xy: np.ndarray, margin: float = 0.0) -> bool:
+        """Whether the base-frame point ``xy`` [m] lies over the bin (inside its walls grown by ``margin``)."""
+        d = np.abs(np.asarray(xy, dtype=float)[:2] - np.asarray(self.centre[:2]))
+        return bool(np.all(d <= np.asarray(self.half_size) + margin))
+
+    def release_offset(self, count: int) -> np.ndarray:
+        """Offset [m] of the release point for the ``count``-th part put into the bin: the quadrants in
+        turn, then the middle again, so parts spread over the floor instead of piling on one spot."""
+        spread = 0.4 * np.asarray(self.half_size)
+        corners = [(0.0, 0.0), (1, 1), (-1, -1), (1, -1), (-1, 1)]
+        cx, cy = corners[count % len(corners)]
+        return np.array([cx * spread[0], cy * spread[1], 0.0])
+
+    def release_position(self, hang: float) -> np.ndarray:
+        """TCP position [m] over the bin's middle where the gripper opens, for a part reaching ``hang`` [m]
+        below the TCP: its underside RELEASE_CLEARANCE above the walls."""
+        x, y, z = self.centre
+        return np.array([x, y, z + self.wall_height + RELEASE_CLEARANCE + hang])
+
+
+@dataclass(frozen=True)
+class CellLayout:
+    """Pick region, bins and the camera-clear observe position of a sorting cell.
+
+    Attributes:
+        pick_region: (x_min, x_max, y_min, y_max) [m] of the table area parts are picked from.
+        table_height: z [m] of the table top in the base frame.
+        bins: One bin per class, keyed by class name.
+        observe_position: TCP position [m] (tool down) where the arm is out of the camera's view of the
+            pick region; the cell captures its images there.
+    """
+
+    pick_region: tuple[float, float, float, float]
+    table_height: float
+    bins: dict[str, Bin] = field(default_factory=dict)
+    observe_position: tuple[float, float, float] = (0.22, -0.40, 0.30)
+
+    def in_pick_region(self, xy: np.ndarray) -> bool:
+        """Whether ``xy`` [m] is on the table inside the pick region and not over any bin."""
+        x, y = float(xy[0]), float(xy[1])
+        x0, x1, y0, y1 = self.pick_region
+        if not (x0 <= x <= x1 and y0 <= y <= y1):
+            return False
+        return not any(b.contains(np.array([x, y]), margin=0.02) for b in self.bins.values())
+
+    def camera_clear(self, tcp_position: np.ndarray) -> bool:
+        """Whether the arm with its TCP at ``tcp_position`` [m] is out of the camera's view of the pick
+        region: TCP over a bin row (beyond the bins' inner edge) and at least CLEAR_HEIGHT above the table.
+        Checked for this cell by rendering (tests/test_cell.py); another cell re-checks it the same way."""
+        inner = min(abs(b.centre[1]) - b.half_size[1] for b in self.bins.values()) if self.bins else np.inf
+        return bool(abs(tcp_position[1]) >= inner and tcp_position[2] >= self.table_height + CLEAR_HEIGHT)
+
+    def bin_for(self, cls: str) -> Bin:
+        """The bin of class ``cls``; ConfigError naming the cell's bins otherwise."""
+        if cls not in self.bins:
+            raise ConfigError(f"the cell has no bin for {cls!r}; bins: {', '.join(self.bins)}")
+        return self.bins[cls]
+
+    def bin_at(self, xy: np.ndarray) -> str | None:
+        """Class of the bin over which ``xy`` [m] lies, None if over none."""
+        for cls, b in self.bins.items():
+            if b.contains(xy):
+                return cls
+        return None
+
+    def to_json(self) -> dict:
+        """JSON-ready dict (the format :meth:`from_json` reads)."""
+        return {
+            "pick_region": list(self.pick_region),
+            "table_height": self.table_height,
+            "observe_position": list(self.observe_position),
+            "bins": {
+                c: {"centre": list(b.centre), "half_size": list(b.half_size), "wall_height": b.wall_height}
+                for c, b in self.bins.items()
+            },
+        }
+
+    @classmethod
+    def from_json(cls, data: dict) -> CellLayout:
+        """A layout from the dict :meth:`to_json` writes; ConfigError naming a missing or bad field."""
+        try:
+            bins = {
+                c: Bin(
+                    c,
+                    tuple(map(float, b["centre"])),
+                    tuple(map(float, b["half_size"])),
+                    float(b.get("wall_height", 0.08)),
+                )
+                for c, b in data["bins"].items()
+            }
+            return cls(
+                pick_region=tuple(map(float, data["pick_region"])),
+                table_height=float(data["table_height"]),
+                bins=bins,
+                observe_position=tuple(map(float, data.get("observe_position", (0.22, -0.40, 0.30)))),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"cell layout is malformed ({exc!r}); expected pick_region, table_height, bins") from exc
+
+
+@functools.cache
+def sim_layout() -> CellLayout:
+    """The layout of the simulated cell, read once from the scene model (bin bodies, work-area site)."""
+    from twin.scene.compose import compile_cell
+    from twin.scene.placement import WorkArea
+
+    model = compile_cell([]).model
+    area = WorkArea.from_model(model)
+    bins = {}
+    for cls in PART_CLASSES:
+        body = model.body(f"bin_{cls}")
+        floor = model.site(f"bin_{cls}")
+        # inside half size = floor half size minus the wall thickness (walls are the body's 2nd..5th boxes)
+        geoms = np.flatnonzero(model.geom_bodyid == body.id)
+        floor_geom = geoms[0]
+        wall = float(model.geom_size[geoms[1]][1])
+        wall_top = float(model.geom_pos[geoms[1]][2] + model.geom_size[geoms[1]][2])
+        hx, hy = (float(s) - 2 * wall for s in model.geom_size[floor_geom][:2])
+        x, y, z = (body.pos + floor.pos).tolist()
+        bins[cls] = Bin(cls, (x, y, z), (hx, hy), wall_top - z)
+    m = PICK_MARGIN
+    return CellLayout(
+        pick_region=(area.x_min - m, area.x_max + m, area.y_min - m, area.y_max + m),
+        table_height=area.top,
+        bins=bins,
+    )

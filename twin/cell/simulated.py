@@ -1,0 +1,128 @@
+"""Episodes on the simulated cell: a random table, the loop on the sim or serial backend, the truth.
+
+Used by ``twin demo`` / ``twin run --backend sim``, the tests and ``benchmarks/bench_sort.py``. The
+loop itself (:class:`~twin.cell.episode.SortingCell`) is the same one that runs a real cell; here it is
+handed a simulated camera and either the simulated controller or the serial controller talking to the
+cabinet emulator (which drives the same simulated arm), and :class:`~twin.cell.truth.SimTruth` scores it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from twin.calib.cli import CELL_NAME
+from twin.calib.convert import DepthConverter
+from twin.cell.episode import CellConfig, EpisodeObserver, EpisodeRecord, SortingCell
+from twin.cell.layout import sim_layout
+from twin.cell.perception import Perception
+from twin.cell.truth import EpisodeTruth, SimTruth
+from twin.errors import CalibrationError, ConfigError
+from twin.scene.catalog import PART_CLASSES
+from twin.sim.camera import SimCamera
+from twin.sim.cell import SimCell
+
+#: Controller backends an episode can run on.
+EPISODE_BACKENDS = ("sim", "serial")
+
+
+def random_classes(
+    seed: int, min_parts: int = 6, max_parts: int = 12, classes: Sequence[str] = PART_CLASSES
+) -> list[str]:
+    """Classes of a random table: ``min_parts``..``max_parts`` parts drawn uniformly from ``classes``."""
+    if not 1 <= min_parts <= max_parts:
+        raise ConfigError(f"need 1 <= min_parts <= max_parts, got {min_parts} and {max_parts}")
+    rng = np.random.default_rng([seed, 8])
+    n = int(rng.integers(min_parts, max_parts + 1))
+    return [str(c) for c in rng.choice(list(classes), size=n)]
+
+
+def load_perception(calibration: Path, camera, table_height: float) -> Perception:
+    """Perception from a hand-eye calibration file checked against ``camera`` and this cell."""
+    from twin.calib.store import converter_from_file
+
+    path = Path(calibration)
+    if not path.exists():
+        raise CalibrationError(
+            f"no calibration file at {path}: run `twin calibrate handeye --out {path}` first "
+            "(or `twin demo`, which calibrates the simulated cell itself)"
+        )
+    intr = camera.intrinsics
+    converter = converter_from_file(path, width=intr.width, height=intr.height, K=intr.K, cell=CELL_NAME)
+    if not isinstance(converter, DepthConverter):
+        raise CalibrationError(
+            f"{path} is a nine-point plane calibration; the sorting loop localises parts in 3D with the "
+            "hand-eye calibration: run `twin calibrate handeye`"
+        )
+    return Perception(converter, table_height)
+
+
+@dataclass
+class SimEpisode:
+    """One simulated episode: the loop's record and the ground-truth score."""
+
+    seed: int
+    classes: list[str]
+    record: EpisodeRecord
+    truth: EpisodeTruth
+
+    def to_dict(self) -> dict:
+        return {"seed": self.seed, "classes": self.classes, **self.record.to_dict(), "truth": self.truth.to_dict()}
+
+
+def run_sim_episode(
+    classes: Sequence[str],
+    *,
+    seed: int,
+    detector,
+    calibration: Path,
+    config: CellConfig | None = None,
+    backend: str = "sim",
+    observers: Sequence[EpisodeObserver] = (),
+    time_scale: float = 8.0,
+    on_ready=None,
+) -> SimEpisode:
+    """Lay out ``classes`` at random (``seed``), sort them, and score the result against the truth.
+
+    Args:
+        detector: Detector with ``detect(rgb)``.
+        calibration: Hand-eye calibration file of the cell.
+        backend: "sim" (SimController) or "serial" (SerialController against an in-process cabinet
+            emulator on a loopback socket, running ``time_scale`` times faster than real time).
+        observers: More observers (rerun logger, progress), called after the truth.
+        on_ready: Called with the SortingCell before it runs (e.g. to hook a signal handler to stop()).
+    """
+    if backend not in EPISODE_BACKENDS:
+        raise ConfigError(f"unknown backend {backend!r}; choose one of {', '.join(EPISODE_BACKENDS)}")
+    config = config or CellConfig()
+    layout = sim_layout()
+    sim = SimCell.build(list(classes), seed=seed)
+    truth = SimTruth(sim, layout, config.pick_confidence)
+    with contextlib.ExitStack() as stack:
+        if backend == "sim":
+            from twin.control.sim_backend import SimController
+
+            controller = SimController(sim=sim, sleep=True)
+            lock = None
+        else:
+            from twin.control.emulator import CabinetConfig, CabinetEmulator
+            from twin.control.serial_backend import SerialController
+
+            # a shared CI machine can stall the host for a few hundred ms: a calm watchdog
+            emulator = stack.enter_context(
+                CabinetEmulator(sim, time_scale=time_scale, config=CabinetConfig(watchdog_timeout=2.0))
+            )
+            controller = SerialController(emulator.url, allowance=0.2)
+            lock = emulator.lock
+        camera = stack.enter_context(SimCamera(sim, segmentation=True, lock=lock))
+        stack.enter_context(controller)
+        perception = load_perception(calibration, camera, layout.table_height)
+        cell = SortingCell(controller, camera, detector, perception, layout, config, observers=[truth, *observers])
+        if on_ready is not None:
+            on_ready(cell)
+        record = cell.run()
+    return SimEpisode(seed, list(classes), record, truth.truth)
