@@ -79,6 +79,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "twin.detect.cli",
     "twin.control.emulator_cli",
     "twin.control.motion_cli",
+    "twin.cell.cli",
 )
 
 
@@ -125,7 +126,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except TwinError as exc:
         print(f"twin {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(summary, indent=2))
+    text = getattr(args, "summary_text", None)  # commands with a readable summary; --json has the figures
+    print(text(summary) if text else json.dumps(summary, indent=2))
     return 0
 
 

@@ -9,7 +9,7 @@ cabinet emulator (which drives the same simulated arm), and :class:`~twin.cell.t
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -83,8 +83,9 @@ def run_sim_episode(
     config: CellConfig | None = None,
     backend: str = "sim",
     observers: Sequence[EpisodeObserver] = (),
+    make_observers: Callable[[SimCell, Perception], Sequence[EpisodeObserver]] | None = None,
     time_scale: float = 8.0,
-    on_ready=None,
+    on_ready: Callable[[SortingCell], None] | None = None,
 ) -> SimEpisode:
     """Lay out ``classes`` at random (``seed``), sort them, and score the result against the truth.
 
@@ -94,6 +95,8 @@ def run_sim_episode(
         backend: "sim" (SimController) or "serial" (SerialController against an in-process cabinet
             emulator on a loopback socket, running ``time_scale`` times faster than real time).
         observers: More observers (rerun logger, progress), called after the truth.
+        make_observers: Builds more observers once the cell and the perception exist (e.g. a rerun
+            logger that shows the simulated cell and the calibrated camera pose).
         on_ready: Called with the SortingCell before it runs (e.g. to hook a signal handler to stop()).
     """
     if backend not in EPISODE_BACKENDS:
@@ -121,7 +124,10 @@ def run_sim_episode(
         camera = stack.enter_context(SimCamera(sim, segmentation=True, lock=lock))
         stack.enter_context(controller)
         perception = load_perception(calibration, camera, layout.table_height)
-        cell = SortingCell(controller, camera, detector, perception, layout, config, observers=[truth, *observers])
+        extra = list(make_observers(sim, perception)) if make_observers is not None else []
+        cell = SortingCell(
+            controller, camera, detector, perception, layout, config, observers=[truth, *observers, *extra]
+        )
         if on_ready is not None:
             on_ready(cell)
         record = cell.run()

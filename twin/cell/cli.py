@@ -1,0 +1,270 @@
+"""`twin run` (the sorting cell on any backend and camera) and `twin demo` (the whole simulated cell)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import signal
+import sys
+from pathlib import Path
+
+from twin.cli_args import int_at_least, whole_number
+
+#: Camera choices of `twin run`.
+CAMERAS = ("sim", "realsense")
+
+
+def _probability(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value}")
+    return value
+
+
+def _load_detector(weights: Path):
+    from twin.detect.infer import Detector
+    from twin.errors import CheckpointError
+
+    if not Path(weights).exists():
+        raise CheckpointError(
+            f"no detector weights at {weights}: pass --weights FILE (a `twin train` best.pt), or leave it out "
+            "for the shipped YOLOv5s-I"
+        )
+    return Detector.from_checkpoint(weights)
+
+
+@contextlib.contextmanager
+def _stop_on_interrupt():
+    """First Ctrl-C asks the loop to stop after the current pick; the episode is then saved."""
+    cells = []
+
+    def handler(signum, frame):
+        if not cells:
+            raise KeyboardInterrupt
+        print("\ntwin: stopping after the current pick (Ctrl-C again to abort)", file=sys.stderr)
+        for c in cells:
+            c.stop()
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield cells.append
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _config(args: argparse.Namespace):
+    from twin.cell.episode import CellConfig
+
+    return CellConfig(pick_confidence=args.pick_confidence, max_picks=args.max_picks, grip_force=args.grip_force)
+
+
+def _finish(args, summary: dict, keeper, files: list[Path], title: str) -> dict:
+    from twin.cell.report import write_report
+
+    if args.out is not None:
+        files += write_report(args.out, summary, keeper, title=title)
+    summary["files"] = [str(f) for f in files]
+    return summary
+
+
+def _summary_text(summary: dict) -> str:
+    """What `twin run` / `twin demo` print on success (the full figures go to --json)."""
+    from twin.cell.report import format_summary
+
+    files = "\n".join(f"  {f}" for f in summary.get("files", []))
+    return format_summary(summary) + (f"\nWritten:\n{files}" if files else "")
+
+
+def _sim_episode(args, detector, calibration: Path, backend: str, title: str) -> dict:
+    """One episode on the simulated table (sim backend, or serial backend against the emulator)."""
+    from twin.cell.report import FrameKeeper, ProgressPrinter, summarise
+    from twin.cell.simulated import random_classes, run_sim_episode
+    from twin.errors import TwinError
+
+    classes = list(args.classes) if args.classes else random_classes(args.seed, args.parts or 6, args.parts or 12)
+    keeper = FrameKeeper()
+    files: list[Path] = []
+    rec = None
+    if args.rerun:
+        from twin.viz import start_recording
+
+        rec = start_recording(f"twin_{title.split()[1]}", path=args.rerun)
+        files.append(Path(args.rerun))
+
+    def make_observers(sim, perception):
+        if rec is None:
+            return []
+        from twin.viz.sort import SortLogger
+
+        return [SortLogger(rec, perception.converter.T_base_camera, sim)]
+
+    print(f"twin: sorting {len(classes)} parts ({', '.join(classes)}) on the {backend} backend", file=sys.stderr)
+    with _stop_on_interrupt() as register:
+        try:
+            episode = run_sim_episode(
+                classes,
+                seed=args.seed,
+                detector=detector,
+                calibration=calibration,
+                config=_config(args),
+                backend=backend,
+                observers=[keeper, ProgressPrinter()],
+                make_observers=make_observers,
+                on_ready=register,
+            )
+        except TwinError:
+            if keeper.record is not None:  # save what the episode did before it failed
+                _finish(args, summarise([keeper.record]), keeper, files, title)
+            raise
+    summary = summarise([episode.record], [episode.truth])
+    summary = {"command": title.split()[1], "seed": args.seed, **summary, "episode": episode.to_dict()}
+    return _finish(args, summary, keeper, files, title)
+
+
+def cmd_demo(args: argparse.Namespace) -> dict:
+    """Calibrate the simulated cell, clear a random table with the shipped detector, report."""
+    from twin.calib.cli import calibrate_handeye_sim
+    from twin.calib.store import save_calibration
+    from twin.detect.cli import SHIPPED_WEIGHTS
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    calibration = out / "calibration.json"
+    print("twin: hand-eye calibration of the simulated cell ...", file=sys.stderr)
+    record, samples, _, _ = calibrate_handeye_sim(seed=args.seed)
+    save_calibration(calibration, record, force=True)  # the demo's own file, made fresh each run
+    print(
+        f"  {record.method}: {len(samples.T_base_flange)} poses, residual {record.score * 1000:.2f} mm -> {calibration}",
+        file=sys.stderr,
+    )
+    detector = _load_detector(args.weights or SHIPPED_WEIGHTS)
+    args.rerun = args.rerun if args.rerun is not None else out / "demo.rrd"
+    summary = _sim_episode(args, detector, calibration, "sim", "twin demo")
+    summary["calibration"] = {"file": str(calibration), "method": record.method, "residual_mm": record.score * 1000}
+    return summary
+
+
+def cmd_run(args: argparse.Namespace) -> dict:
+    """The sorting loop on the chosen backend and camera."""
+    from twin.detect.cli import SHIPPED_WEIGHTS
+    from twin.errors import ConfigError
+
+    if args.backend == "sim" and args.camera != "sim":
+        raise ConfigError("the sim backend moves the simulated arm: use it with --camera sim (or --backend serial)")
+    detector = _load_detector(args.weights or SHIPPED_WEIGHTS)
+    if args.camera == "sim":
+        if args.port:
+            raise ConfigError(
+                "--port is for a real cabinet (--camera realsense); with --camera sim the serial backend talks "
+                "to an emulator of the simulated cell started here"
+            )
+        return _sim_episode(args, detector, args.calibration, args.backend, "twin run")
+    return _real_episode(args, detector)
+
+
+def _real_episode(args, detector) -> dict:
+    """A real cell: serial cabinet + RealSense; nothing simulated, no truth."""
+    from twin.cell.episode import SortingCell
+    from twin.cell.layout import CellLayout, sim_layout
+    from twin.cell.report import FrameKeeper, ProgressPrinter, summarise
+    from twin.cell.simulated import load_perception
+    from twin.control.serial_backend import SerialController
+    from twin.errors import ConfigError, TwinError
+    from twin.realsense import RealSenseCamera
+
+    if not args.port:
+        raise ConfigError("a real cell needs the cabinet's serial port: --port /dev/ttyUSB0 (or a pyserial URL)")
+    if args.layout:
+        import json
+
+        layout = CellLayout.from_json(json.loads(Path(args.layout).read_text()))
+    else:
+        layout = sim_layout()
+    keeper = FrameKeeper()
+    files: list[Path] = []
+    observers = [keeper, ProgressPrinter()]
+    with RealSenseCamera() as camera, SerialController(args.port) as controller, _stop_on_interrupt() as register:
+        perception = load_perception(args.calibration, camera, layout.table_height)
+        if args.rerun:
+            from twin.viz import start_recording
+            from twin.viz.sort import SortLogger
+
+            observers.append(
+                SortLogger(start_recording("twin_run", path=args.rerun), perception.converter.T_base_camera)
+            )
+            files.append(Path(args.rerun))
+        cell = SortingCell(controller, camera, detector, perception, layout, _config(args), observers=observers)
+        register(cell)
+        try:
+            record = cell.run()
+        except TwinError:
+            if keeper.record is not None:
+                _finish(args, summarise([keeper.record]), keeper, files, "twin run")
+            raise
+    summary = {"command": "run", **summarise([record]), "episode": record.to_dict()}
+    return _finish(args, summary, keeper, files, "twin run")
+
+
+def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
+    from twin.scene.catalog import PART_CLASSES
+
+    p.add_argument("--seed", type=whole_number, default=0, help="seed of the random table (simulated cell)")
+    p.add_argument(
+        "--parts", type=int_at_least(1), help="number of parts on the simulated table (default: random 6..12)"
+    )
+    p.add_argument("--classes", nargs="+", choices=PART_CLASSES, metavar="CLASS", help="exact parts to lay out")
+    p.add_argument("--weights", type=Path, help="detector checkpoint (default: the shipped YOLOv5s-I)")
+    p.add_argument(
+        "--pick-confidence",
+        type=_probability,
+        default=0.7,
+        help="lowest detection score sorted by its class (default 0.7; below, parts are set aside and looked at again)",
+    )
+    p.add_argument("--grip-force", type=float, default=40.0, help="squeeze force per finger [N] (default 40)")
+    p.add_argument("--max-picks", type=int_at_least(1), default=60, help="pick attempts before stopping (default 60)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=out_default,
+        help=f"folder for report.md, first.png, last.png (default {out_default})",
+    )
+    p.add_argument("--rerun", type=Path, metavar="FILE", help="rerun recording of the episode (.rrd)")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the machine-readable summary here")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from twin.cell.simulated import EPISODE_BACKENDS
+
+    r = sub.add_parser(
+        "run",
+        help="the sorting cell: detect, localise, grasp and sort until the table is clear",
+        description="Run the sorting loop. --backend sim --camera sim: the simulated cell. --backend serial "
+        "--camera sim: the same through the serial protocol against an emulated cabinet. --backend serial --port "
+        "DEV --camera realsense: a real cell. Needs a hand-eye calibration file (`twin calibrate handeye`).",
+    )
+    r.add_argument("--backend", choices=EPISODE_BACKENDS, default="sim", help="controller backend (default sim)")
+    r.add_argument("--camera", choices=CAMERAS, default="sim", help="camera (default sim)")
+    r.add_argument("--port", help="serial port or pyserial URL of a real cabinet (with --camera realsense)")
+    r.add_argument(
+        "--calibration",
+        type=Path,
+        default=Path("calibration.json"),
+        help="hand-eye calibration file (default calibration.json)",
+    )
+    r.add_argument(
+        "--layout", type=Path, help="cell layout JSON of a real cell (pick region, bins; default: the sim's)"
+    )
+    _common(r, Path("out/run"))
+    r.set_defaults(func=cmd_run, summary_text=_summary_text)
+    d = sub.add_parser(
+        "demo",
+        help="the whole simulated cell: calibrate, clear a random table, report",
+        description="Calibrate the simulated cell (hand-eye), lay out a random table, sort it with the shipped "
+        "detector, print a summary, write OUT/report.md, OUT/first.png, OUT/last.png, OUT/demo.rrd.",
+    )
+    _common(d, Path("out/demo"))
+    d.set_defaults(func=cmd_demo, summary_text=_summary_text)
