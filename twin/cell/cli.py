@@ -138,7 +138,8 @@ def cmd_demo(args: argparse.Namespace) -> dict:
     record, samples, _, _ = calibrate_handeye_sim(seed=args.seed)
     save_calibration(calibration, record, force=True)  # the demo's own file, made fresh each run
     print(
-        f"  {record.method}: {len(samples.T_base_flange)} poses, residual {record.score * 1000:.2f} mm -> {calibration}",
+        f"  {record.method}: {len(samples.T_base_flange)} poses, "
+        f"residual {record.score * 1000:.2f} mm -> {calibration}",
         file=sys.stderr,
     )
     detector = _load_detector(args.weights or SHIPPED_WEIGHTS)

@@ -57,6 +57,12 @@ ARRIVE_TOLERANCE = 5e-3
 FREE_TOLERANCE = 2e-2
 #: Longest a held part is assumed to hang below the TCP [m] when choosing the release height.
 MAX_HANG = 0.09
+#: Height [m] above a part's tallest resting height from which its pixels may be another part's.
+UNDER_TOLERANCE = 0.01
+#: A detection in the next frame with this IoU and the same class is the same part, not moved.
+SAME_PART_IOU = 0.6
+#: Radius [m] around the target within which a vanished detection may be what the fingers took.
+NEIGHBOUR_RADIUS = 0.1
 #: Outcomes of one pick attempt.
 PLACED, SET_ASIDE, MISSED, DROPPED = "placed", "set_aside", "missed", "dropped"
 
@@ -132,6 +138,9 @@ class PickRecord:
         sim_time: Backend clock time [s] the attempt took (arm moves and gripper).
         wall_time: Wall-clock time [s] of the attempt, perception of its frame included.
         set_aside_to: Where an unsure part is put down [m] (None when it goes to a bin).
+        held_class: When the check over the bin found another part in the gripper than planned: its class
+            (None: unknown, so it was set aside). None as well when the check agreed.
+        note: What the check over the bin found.
     """
 
     index: int
@@ -146,6 +155,8 @@ class PickRecord:
     sim_time: float = 0.0
     wall_time: float = 0.0
     set_aside_to: np.ndarray | None = None
+    held_class: str | None = None
+    note: str = ""
 
     def to_dict(self) -> dict:
         return {
@@ -160,6 +171,8 @@ class PickRecord:
             "held_opening_mm": round(self.held_opening * 1000, 1),
             "sim_time_s": round(self.sim_time, 3),
             "wall_time_s": round(self.wall_time, 3),
+            "held_class": self.held_class,
+            "note": self.note,
             "set_aside_to_mm": None
             if self.set_aside_to is None
             else [round(float(v) * 1000, 1) for v in self.set_aside_to],
@@ -268,6 +281,9 @@ class SortingCell:
         self._q_observe: np.ndarray | None = None
         self._placed_per_bin: dict[str, int] = {}
         self._last_frame: Frame | None = None
+        self._rec: EpisodeRecord | None = None
+        self._views: list[PartView] = []
+        self._pick_plan = None
 
     def stop(self) -> None:
         """Ask the loop to end after the current pick (thread and signal safe)."""
@@ -295,6 +311,7 @@ class SortingCell:
                     break
                 t_frame = time.perf_counter()
                 self._last_frame, views = self._perceive(rec)
+                self._rec, self._views = rec, views
                 chosen, left = self._choose(views, failed, set_aside)
                 if chosen is None:
                     rec.left = left
@@ -313,7 +330,7 @@ class SortingCell:
                 for o in self.observers:
                     o.on_plan(pick)
                 t_sim = self._clock()
-                self._pick_and_place(pick, plan)
+                self._pick_and_place(pick, plan, view)
                 pick.sim_time = self._clock() - t_sim
                 pick.wall_time = time.perf_counter() - t_frame
                 rec.picks.append(pick)
@@ -322,7 +339,7 @@ class SortingCell:
                 if pick.outcome in (PLACED, SET_ASIDE):
                     failures = 0
                     if pick.outcome == SET_ASIDE:
-                        set_aside.add(spot, set_aside.count(view.position) + 1)
+                        set_aside.add(pick.set_aside_to, set_aside.count(view.position) + 1)
                 else:
                     failures += 1
                     failed.add(view.position)
@@ -391,8 +408,14 @@ class SortingCell:
                 unsure.append(v)
 
         def priority(v: PartView):
-            # least covered, then highest (a part on a pile comes off first), then surest
-            return (round(v.overlap / 0.25), -round(v.position[2] / 0.01), -v.detection.score)
+            # parts that may lie under another last, then least covered, then highest (a part on a
+            # pile comes off first), then surest
+            return (
+                self._maybe_under(v, views),
+                round(v.overlap / 0.25),
+                -round(v.position[2] / 0.01),
+                -v.detection.score,
+            )
 
         q = self.controller.read_joints()
         for group, setting_aside in ((sorted(sure, key=priority), False), (sorted(unsure, key=priority), True)):
@@ -423,6 +446,16 @@ class SortingCell:
                 return (v, grasp, plan, spot), left
         return None, left
 
+    def _maybe_under(self, view: PartView, views: list[PartView]) -> bool:
+        """Whether the part may lie under another one: its pixels rise higher than the part can stand on
+        its own (its middle extent: a resting part lies on its largest faces) while another detection
+        covers its box. Then the highest pixels are likely the other part's, and the grasp would take that.
+        """
+        own = max_resting_height(view.detection.class_name)
+        if view.height_map is None or view.height_map.part_top <= own + UNDER_TOLERANCE:
+            return False
+        return any(_covers(w, view) for w in views if w is not view)
+
     def _nearest_yaw(self, T: np.ndarray, q: np.ndarray) -> np.ndarray:
         """``T`` or ``T`` turned half a turn about the tool axis (same grasp), whichever the wrist reaches
         with less rotation from the current tool yaw."""
@@ -438,17 +471,18 @@ class SortingCell:
 
     # ---- motion -------------------------------------------------------------------------------
 
-    def _pick_and_place(self, pick: PickRecord, plan) -> None:
+    def _pick_and_place(self, pick: PickRecord, plan, view: PartView) -> None:
         """Pick, verify, place (or set aside); whatever happened, end with open fingers where the camera
         sees the table: over a bin row already, or at the observe pose."""
-        self._pick_and_place_steps(pick, plan)
+        self._pick_and_place_steps(pick, plan, view)
         if self.controller.read_gripper() < self.config.min_held_opening:
             self.controller.open_gripper()
         if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
             self._move_to_observe()
 
-    def _pick_and_place_steps(self, pick: PickRecord, plan) -> None:
+    def _pick_and_place_steps(self, pick: PickRecord, plan, view: PartView) -> None:
         cfg, ctrl = self.config, self.controller
+        self._pick_plan = plan
         ctrl.open_gripper(pick.grasp.opening)
         if not self._run("approach", plan.approach, may_block=True):
             # the arm met something on the way (a part higher than the frame showed): stop and back off
@@ -479,23 +513,56 @@ class SortingCell:
             ctrl.open_gripper()
             return
         if pick.set_aside_to is not None:
-            T = plan.T_grasp.copy()
-            T[:2, 3] = pick.set_aside_to[:2]
-            T[2, 3] += 0.004  # the part was held this high above what it lay on: put it down just above
-            T_place = [T]
+            self._place(pick, [self._set_aside_pose(pick, plan)])
         else:
-            bin_ = self.layout.bin_for(pick.cls)
-            filled = self._placed_per_bin.get(pick.cls, 0)
-            self._placed_per_bin[pick.cls] = filled + 1
-            # low over the bin (the held part's underside just clears the walls): a short fall, no bounce out
-            position = bin_.release_position(min(pick.grasp.height, MAX_HANG)) + bin_.release_offset(filled)
-            T_place = self._release_poses(position, plan.T_above)
-        self._place(pick, T_place)
+            self._place(pick, self._bin_poses(pick.cls, pick, plan), verify=view)
 
-    def _place(self, pick: PickRecord, T_options: list[np.ndarray]) -> None:
+    def _set_aside_pose(self, pick: PickRecord, plan) -> np.ndarray:
+        T = plan.T_grasp.copy()
+        T[:2, 3] = pick.set_aside_to[:2]
+        T[2, 3] += 0.004  # the part was held this high above what it lay on: put it down just above
+        return T
+
+    def _bin_poses(self, cls: str, pick: PickRecord, plan) -> list[np.ndarray]:
+        bin_ = self.layout.bin_for(cls)
+        filled = self._placed_per_bin.get(cls, 0)
+        self._placed_per_bin[cls] = filled + 1
+        # low over the bin (the held part's underside just clears the walls): a short fall, no bounce out
+        position = bin_.release_position(min(pick.grasp.height, MAX_HANG)) + bin_.release_offset(filled)
+        return self._release_poses(position, plan.T_above)
+
+    def _held_class(self, target: PartView, views: list[PartView]) -> tuple[str | None, str]:
+        """What vision says the gripper holds, from the frame taken with the part over its bin.
+
+        The target left the table: the class it was detected as. The target is still there (the grasp
+        took a neighbour): the class of the one confident detection near the grasp that vanished, or
+        None (unknown) if there is not exactly one. Returns (class or None, a note).
+        """
+        before = [v for v in self._views if v is not target]
+        if not any(_same_part(target, w) for w in views):
+            return target.detection.class_name, "target left the table"
+        gone = [
+            v
+            for v in before
+            if np.linalg.norm(v.position[:2] - target.position[:2]) <= NEIGHBOUR_RADIUS
+            and not any(_same_part(v, w) for w in views)
+        ]
+        sure = [v for v in gone if v.detection.score >= self.config.pick_confidence]
+        if len(gone) == 1 and len(sure) == 1:
+            return sure[
+                0
+            ].detection.class_name, f"target still on the table; took the {sure[0].detection.class_name} beside it"
+        return None, "target still on the table; what was taken is unclear"
+
+    def _place(self, pick: PickRecord, T_options: list[np.ndarray], verify: PartView | None = None) -> None:
         """Carry the held part over the first reachable of ``T_options``, go straight down to it (a held
         part stops swinging on the way), release, and rise straight up again (the part falls clear
-        instead of being swept along)."""
+        instead of being swept along).
+
+        With ``verify`` (the detection the part was picked as), a frame is taken while the arm is over
+        the bin and out of the camera's view: if the part left the table the placing goes on; if it is
+        still there, the held part goes to the bin of the part that left instead, or is set aside.
+        """
         cfg, ctrl = self.config, self.controller
         speed = cfg.holding_speed
         place, why = None, ""
@@ -519,6 +586,19 @@ class SortingCell:
         if ctrl.read_gripper() < cfg.min_held_opening:
             pick.outcome, pick.stage = DROPPED, "transfer"
             return
+        if verify is not None and self.layout.camera_clear(ctrl.read_tcp_pose()[:3, 3]):
+            frame, views = self._perceive(self._rec)
+            held, pick.note = self._held_class(verify, views)
+            if held != pick.cls:
+                pick.held_class = held
+                if held is None:
+                    pick.set_aside_to = self.perception.free_spot(frame, self.layout)
+                    if pick.set_aside_to is not None:
+                        self._place(pick, [self._set_aside_pose(pick, self._pick_plan)])
+                        return
+                    held = pick.cls  # nowhere to put it down: the detected class's bin is the best guess
+                self._place(pick, self._bin_poses(held, pick, place))
+                return
         arrived = self._run("descend", place.descend, may_block=True, speed=speed)
         if not arrived:
             ctrl.stop()  # something higher than expected under the part: release where the arm stopped
@@ -631,6 +711,32 @@ def plan_joint_move_to(controller: Controller, q_goal: np.ndarray, speed: float)
     return plan_joint_move(
         controller.read_joints(), q_goal, lim.qd_max, lim.qdd_max, speed=speed, dt=lim.command_period
     )
+
+
+def max_resting_height(cls: str) -> float:
+    """Tallest a part of class ``cls`` stands when it rests on the table [m]: its middle extent."""
+    from twin.scene.catalog import part_info
+
+    return float(sorted(part_info(cls).size)[1])
+
+
+def _covers(other: PartView, view: PartView) -> bool:
+    """Whether ``other``'s box covers at least a fifth of ``view``'s box."""
+    a, b = np.asarray(view.detection.box), np.asarray(other.detection.box)
+    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
+    return ix * iy >= 0.2 * (a[2] - a[0]) * (a[3] - a[1])
+
+
+def _same_part(a: PartView, b: PartView) -> bool:
+    """Whether two detections from different frames are the same part lying where it was."""
+    if a.detection.class_name != b.detection.class_name:
+        return False
+    x1, y1, x2, y2 = a.detection.box
+    u1, v1, u2, v2 = b.detection.box
+    ix, iy = max(0.0, min(x2, u2) - max(x1, u1)), max(0.0, min(y2, v2) - max(y1, v1))
+    inter = ix * iy
+    return inter / ((x2 - x1) * (y2 - y1) + (u2 - u1) * (v2 - v1) - inter) >= SAME_PART_IOU
 
 
 def _left(view: PartView, why: str) -> dict:

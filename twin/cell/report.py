@@ -14,6 +14,7 @@ Definitions (per episode, summed over episodes):
 
 from __future__ import annotations
 
+import re
 from collections import Counter
 from pathlib import Path
 
@@ -116,9 +117,9 @@ def summarise(records: list[EpisodeRecord], truths: list[EpisodeTruth] | None = 
 
 
 def _reason(text: str) -> str:
-    """A reason without its numbers (so equal causes count together)."""
-    head = text.split(":")[0].split("(")[0].strip()
-    return "".join(c for c in head if not c.isdigit()).strip() or text
+    """A reason without its details and numbers (so equal causes count together)."""
+    head = re.sub(r" \(.*?\)", "", text.split(":")[0])
+    return re.sub(r"\d+(\.\d+)?\s*", "", head).strip() or text
 
 
 def format_summary(summary: dict) -> str:
@@ -139,7 +140,8 @@ def format_summary(summary: dict) -> str:
         t = s["truth"]
         d = t["detection"]["all"]
         lines += [
-            f"Ground truth: {t['correct_bin']} of {t['parts']} parts in the right bin (sorted {t['sorted_rate'] * 100:.1f} %,"
+            f"Ground truth: {t['correct_bin']} of {t['parts']} parts in the right bin"
+            f" (sorted {t['sorted_rate'] * 100:.1f} %,"
             f" correct-bin rate {t['correct_bin_rate'] * 100:.1f} %), {t['mis_sorted']} mis-sorted,"
             f" {t['left_on_table']} left, {t['lost_on_floor']} on the floor",
             f"  live detection: precision {d['precision']:.3f}, recall {d['recall']:.3f} "
