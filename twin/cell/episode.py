@@ -45,7 +45,7 @@ from twin.cell.perception import PartView, Perception
 from twin.control.controller import Controller
 from twin.control.ik import ArmIK, top_down_pose
 from twin.control.motions import plan_pick, solve_or_raise
-from twin.control.trajectory import plan_joint_move
+from twin.control.trajectory import JointTrajectory, plan_joint_move
 from twin.errors import CameraError, MotionError, SafetyLimitError, TwinError, UnreachableError
 from twin.geometry import rotation_about_z
 from twin.sim.grasp_trial import READY_QPOS
@@ -63,6 +63,9 @@ UNDER_TOLERANCE = 0.01
 SAME_PART_IOU = 0.6
 #: Radius [m] around the target within which a vanished detection may be what the fingers took.
 NEIGHBOUR_RADIUS = 0.1
+#: TCP height [m] of the point above a bin that the arm carries a part to, before it goes straight down:
+#: high enough that a hanging part clears the walls and the piles of the bins it passes.
+TRANSFER_HEIGHT = 0.24
 #: Outcomes of one pick attempt.
 PLACED, SET_ASIDE, MISSED, DROPPED = "placed", "set_aside", "missed", "dropped"
 
@@ -92,7 +95,7 @@ class CellConfig:
     min_held_opening: float = 0.004
     approach_clearance: float = 0.08
     speed: float = 1.0
-    holding_speed: float = 0.8
+    holding_speed: float = 1.0
     tcp_speed: float = 0.5
     max_picks: int = 60
     max_failures: int = 5
@@ -280,6 +283,7 @@ class SortingCell:
         self._stop = threading.Event()
         self._q_observe: np.ndarray | None = None
         self._placed_per_bin: dict[str, int] = {}
+        self._bin_fill: dict[str, float] = {}  # estimated pile height per bin [m] above its floor
         self._last_frame: Frame | None = None
         self._rec: EpisodeRecord | None = None
         self._views: list[PartView] = []
@@ -484,19 +488,11 @@ class SortingCell:
         cfg, ctrl = self.config, self.controller
         self._pick_plan = plan
         ctrl.open_gripper(pick.grasp.opening)
-        if not self._run("approach", plan.approach, may_block=True):
-            # the arm met something on the way (a part higher than the frame showed): stop and back off
-            pick.outcome, pick.stage = MISSED, "approach (blocked)"
-            ctrl.stop()
-            self._wait("stop", timeout=2.0, may_block=True)
-            self._run("observe", plan_joint_move_to(ctrl, plan.approach.start, 0.3))
-            return
-        if not self._run("descend", plan.descend, may_block=True):
-            # the fingers met something the height map did not show: back off, count a failed attempt
+        # approach and descent as one motion: no stop above the part
+        if not self._run("descend", plan.approach.then(plan.descend), may_block=True):
+            # the arm or fingers met something the frame did not show: stop, back off, count a failed attempt
             pick.outcome, pick.stage = MISSED, "descend (blocked)"
-            ctrl.stop()
-            self._wait("stop", timeout=2.0, may_block=True)
-            self._run("lift", plan_joint_move_to(ctrl, plan.descend.start, 0.3))
+            self._back_off(plan.descend.start)
             return
         ctrl.close_gripper(cfg.grip_force)
         # the fingers may keep creeping on a part that rolls between them: read the opening anyway
@@ -507,15 +503,23 @@ class SortingCell:
             ctrl.open_gripper(pick.grasp.opening)
             self._run("lift", plan.lift)
             return
-        self._run("lift", plan.lift)
-        if ctrl.read_gripper() < cfg.min_held_opening:
-            pick.outcome, pick.stage = DROPPED, "lift"
-            ctrl.open_gripper()
-            return
+        # lift and carry as one motion (a part lost on the way shows when the arm arrives)
         if pick.set_aside_to is not None:
-            self._place(pick, [self._set_aside_pose(pick, plan)])
+            self._place(pick, [self._set_aside_pose(pick, plan)], lead_in=plan.lift)
         else:
-            self._place(pick, self._bin_poses(pick.cls, pick, plan), verify=view)
+            self._place(pick, self._bin_poses(pick.cls, pick, plan), verify=view, lead_in=plan.lift)
+
+    def _back_off(self, q_clear: np.ndarray) -> None:
+        """After a blocked motion: stop, open, and go back slowly to ``q_clear`` (above the part), or
+        straight to the observe pose if even that is blocked."""
+        ctrl = self.controller
+        ctrl.stop()
+        self._wait("stop", timeout=2.0, may_block=True)
+        ctrl.open_gripper()
+        if not self._run("lift", plan_joint_move_to(ctrl, q_clear, 0.3), may_block=True):
+            ctrl.stop()
+            self._wait("stop", timeout=2.0, may_block=True)
+            self._run("observe", plan_joint_move_to(ctrl, self._observe_move(ctrl.read_joints()).end, 0.3))
 
     def _set_aside_pose(self, pick: PickRecord, plan) -> np.ndarray:
         T = plan.T_grasp.copy()
@@ -524,11 +528,18 @@ class SortingCell:
         return T
 
     def _bin_poses(self, cls: str, pick: PickRecord, plan) -> list[np.ndarray]:
+        """Release poses over the bin of ``cls``: low (the held part's underside just clears the walls or
+        the pile in the bin, a short fall, no bounce out), spread over the floor as the bin fills."""
+        from twin.scene.catalog import part_info
+
         bin_ = self.layout.bin_for(cls)
         filled = self._placed_per_bin.get(cls, 0)
         self._placed_per_bin[cls] = filled + 1
-        # low over the bin (the held part's underside just clears the walls): a short fall, no bounce out
-        position = bin_.release_position(min(pick.grasp.height, MAX_HANG)) + bin_.release_offset(filled)
+        fill = self._bin_fill.get(cls, 0.0)
+        size = sorted(part_info(cls).size)
+        # a rough pile height: parts lie on their largest faces, about one layer per bin floor covered
+        self._bin_fill[cls] = fill + size[0] * (size[1] * size[2]) / (4 * bin_.half_size[0] * bin_.half_size[1])
+        position = bin_.release_position(min(pick.grasp.height, MAX_HANG), fill) + bin_.release_offset(filled, size[2])
         return self._release_poses(position, plan.T_above)
 
     def _held_class(self, target: PartView, views: list[PartView]) -> tuple[str | None, str]:
@@ -539,14 +550,17 @@ class SortingCell:
         None (unknown) if there is not exactly one. Returns (class or None, a note).
         """
         before = [v for v in self._views if v is not target]
-        if not any(_same_part(target, w) for w in views):
-            return target.detection.class_name, "target left the table"
         gone = [
             v
             for v in before
             if np.linalg.norm(v.position[:2] - target.position[:2]) <= NEIGHBOUR_RADIUS
             and not any(_same_part(v, w) for w in views)
         ]
+        if not any(_same_part(target, w) for w in views):
+            other = [v for v in gone if v.detection.class_name != target.detection.class_name]
+            if other:  # a neighbour of another class vanished with it: both may hang in the fingers
+                return None, f"target and the {other[0].detection.class_name} beside it left the table together"
+            return target.detection.class_name, "target left the table"
         sure = [v for v in gone if v.detection.score >= self.config.pick_confidence]
         if len(gone) == 1 and len(sure) == 1:
             return sure[
@@ -554,7 +568,13 @@ class SortingCell:
             ].detection.class_name, f"target still on the table; took the {sure[0].detection.class_name} beside it"
         return None, "target still on the table; what was taken is unclear"
 
-    def _place(self, pick: PickRecord, T_options: list[np.ndarray], verify: PartView | None = None) -> None:
+    def _place(
+        self,
+        pick: PickRecord,
+        T_options: list[np.ndarray],
+        verify: PartView | None = None,
+        lead_in: JointTrajectory | None = None,
+    ) -> None:
         """Carry the held part over the first reachable of ``T_options``, go straight down to it (a held
         part stops swinging on the way), release, and rise straight up again (the part falls clear
         instead of being swept along).
@@ -562,27 +582,45 @@ class SortingCell:
         With ``verify`` (the detection the part was picked as), a frame is taken while the arm is over
         the bin and out of the camera's view: if the part left the table the placing goes on; if it is
         still there, the held part goes to the bin of the part that left instead, or is set aside.
+        ``lead_in`` (the lift off the table) runs first, joined to the carrying motion without a stop.
         """
         cfg, ctrl = self.config, self.controller
+        q_start = ctrl.read_joints() if lead_in is None else lead_in.end
         speed = cfg.holding_speed
         place, why = None, ""
-        for T in T_options:
-            try:
-                place = plan_pick(
-                    self.ik,
-                    ctrl.read_joints(),
-                    T,
-                    ctrl.limits,
-                    clearance=RETREAT_HEIGHT,
-                    speed=speed,
-                    tcp_speed=cfg.tcp_speed,
-                )
+        # high above the bin first (over the other bins' piles), lower where the arm cannot reach that high
+        heights = [max(RETREAT_HEIGHT, TRANSFER_HEIGHT - T_options[0][2, 3]), RETREAT_HEIGHT]
+        for clearance in heights if verify is not None else heights[1:]:
+            for T in T_options:
+                try:
+                    place = plan_pick(
+                        self.ik,
+                        q_start,
+                        T,
+                        ctrl.limits,
+                        clearance=clearance,
+                        speed=speed,
+                        tcp_speed=cfg.tcp_speed,
+                    )
+                    break
+                except UnreachableError as exc:
+                    why = str(exc)
+            if place is not None:
                 break
-            except UnreachableError as exc:
-                why = str(exc)
         if place is None:
-            raise MotionError(f"cannot reach the place pose for the {pick.cls} part: {why}")
-        self._run("transfer", place.approach, speed=speed)
+            spot = (
+                None
+                if pick.set_aside_to is not None or self._last_frame is None
+                else self.perception.free_spot(self._last_frame, self.layout)
+            )
+            if spot is None:
+                raise MotionError(f"cannot reach the place pose for the {pick.cls} part: {why}")
+            # the wrist cannot turn there from here: put the part down on the table and start again
+            pick.set_aside_to, pick.note = spot, f"place pose unreachable ({why}); set aside"
+            self._place(pick, [self._set_aside_pose(pick, self._pick_plan)], lead_in=lead_in)
+            return
+        carry = place.approach if lead_in is None else lead_in.then(place.approach)
+        self._run("transfer", carry, speed=speed)
         if ctrl.read_gripper() < cfg.min_held_opening:
             pick.outcome, pick.stage = DROPPED, "transfer"
             return
@@ -606,7 +644,10 @@ class SortingCell:
         pick.outcome = SET_ASIDE if pick.set_aside_to is not None else PLACED
         ctrl.open_gripper(pick.grasp.opening if pick.set_aside_to is not None else None)
         self._wait("release", may_block=True)
-        self._run("retreat", place.lift if arrived else plan_joint_move_to(ctrl, place.descend.start, 0.5))
+        retreat = place.lift if arrived else plan_joint_move_to(ctrl, place.descend.start, 0.5)
+        if not self.layout.camera_clear(self.ik.forward(retreat.end)[:3, 3]):
+            retreat = retreat.then(self._observe_move(retreat.end))  # on to where the camera sees the table
+        self._run("retreat", retreat)
 
     def _release_poses(self, position: np.ndarray, T_held: np.ndarray) -> list[np.ndarray]:
         """Tool poses over a bin, best first: the fingers' closing axis at 45 degrees to the bin's sides, so
@@ -623,14 +664,21 @@ class SortingCell:
             poses.append(T)
         return poses
 
-    def _move_to_observe(self) -> None:
-        ctrl = self.controller
+    def _observe_move(self, q_from: np.ndarray) -> JointTrajectory:
+        """Joint move from ``q_from`` to the observe pose (where the arm is out of the camera's view)."""
         if self._q_observe is None:
             T = top_down_pose(self.layout.observe_position)
             self._q_observe = solve_or_raise(self.ik, T, READY_QPOS, "observe").q
-        if np.max(np.abs(ctrl.read_joints() - self._q_observe)) < 1e-3:
-            return
-        self._run("observe", plan_joint_move_to(ctrl, self._q_observe, self.config.speed))
+        lim = self.controller.limits
+        return plan_joint_move(
+            q_from, self._q_observe, lim.qd_max, lim.qdd_max, speed=self.config.speed, dt=lim.command_period
+        )
+
+    def _move_to_observe(self) -> None:
+        q = self.controller.read_joints()
+        move = self._observe_move(q)
+        if np.max(np.abs(q - move.end)) >= 1e-3:
+            self._run("observe", move)
 
     def _run(self, name: str, trajectory, *, may_block: bool = False, speed: float | None = None) -> bool:
         """Execute ``trajectory`` and wait for it; False if it ``may_block`` and did not arrive.

@@ -176,8 +176,8 @@ class GraspPlanner:
                 rows, mids, widths, contact = rows[free], mids[free], widths[free], contact[free]
                 xy = self._unrotate(hm, angle, size, rows, mids)
                 dist = np.linalg.norm(xy - centroid, axis=1)
-                # nearest the centroid first (2 mm bins), then deepest between the fingers, pad contact, narrow
-                key = np.round(dist / 0.002) - (top - z) / 0.01 - contact * 0.5 + widths / 0.2
+                # nearest the centroid first (2 mm bins), then pad contact, then narrow
+                key = np.round(dist / 0.002) - contact * 0.5 + widths / 0.2
                 i = int(np.argmin(key))
                 if best_key is None or key[i] < best_key:
                     best_key = key[i]

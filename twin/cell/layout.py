@@ -45,19 +45,22 @@ class Bin:
         d = np.abs(np.asarray(xy, dtype=float)[:2] - np.asarray(self.centre[:2]))
         return bool(np.all(d <= np.asarray(self.half_size) + margin))
 
-    def release_offset(self, count: int) -> np.ndarray:
+    def release_offset(self, count: int, part_size: float = 0.0) -> np.ndarray:
         """Offset [m] of the release point for the ``count``-th part put into the bin: the quadrants in
-        turn, then the middle again, so parts spread over the floor instead of piling on one spot."""
-        spread = 0.4 * np.asarray(self.half_size)
+        turn, then the middle again, so parts spread over the floor instead of piling on one spot; no
+        further out than keeps a part of largest extent ``part_size`` [m] inside the walls."""
+        room = np.clip(np.asarray(self.half_size) - part_size / 2 - 0.01, 0.0, None)
+        spread = np.minimum(0.4 * np.asarray(self.half_size), room)
         corners = [(0.0, 0.0), (1, 1), (-1, -1), (1, -1), (-1, 1)]
         cx, cy = corners[count % len(corners)]
         return np.array([cx * spread[0], cy * spread[1], 0.0])
 
-    def release_position(self, hang: float) -> np.ndarray:
+    def release_position(self, hang: float, fill: float = 0.0) -> np.ndarray:
         """TCP position [m] over the bin's middle where the gripper opens, for a part reaching ``hang`` [m]
-        below the TCP: its underside RELEASE_CLEARANCE above the walls."""
+        below the TCP: its underside RELEASE_CLEARANCE above the walls, or above the parts already in the
+        bin when they pile higher (``fill`` [m] above the floor)."""
         x, y, z = self.centre
-        return np.array([x, y, z + self.wall_height + RELEASE_CLEARANCE + hang])
+        return np.array([x, y, z + max(self.wall_height, fill) + RELEASE_CLEARANCE + hang])
 
 
 @dataclass(frozen=True)
