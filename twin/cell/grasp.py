@@ -10,6 +10,7 @@ run of obstacle cells through the part, so that run must
 * have free space beside it for both fingers (their thickness plus clearance, down to the tip height),
 * stand higher than the pad centre, so the pads squeeze the part and not just graze a lip,
 * rise to the pad centre at both ends, so the pads press on flanks, not on a surface sloping away,
+* meet the pads over most of their width (a face, not a corner squeezed across its diagonal),
 * leave the palm above the fingers clear of anything taller (a part on a pile next to it).
 
 Among valid candidates the planner takes the one nearest the part's centroid seen from above (least
@@ -50,6 +51,9 @@ MIN_GRASP_HEIGHT = 0.013
 #: The part's flanks under the pads must stand at least this close [m] to the pad centre's height:
 #: squeezing a surface that falls away below the pads (a dome, a tilted disc) pushes the part out.
 FLANK_TOLERANCE = 0.003
+#: The pads must meet the part over this share of their width, FACE_DEPTH [m] in from the part's edge.
+MIN_FACE_FILL = 0.6
+FACE_DEPTH = 0.006
 #: Smallest share of a squeezed run that must be the detected part.
 MIN_PART_SHARE = 0.8
 #: Closing directions tried [rad] (the gripper is symmetric under a half turn).
@@ -165,7 +169,7 @@ class GraspPlanner:
             part_strip = cv2.dilate(part, strip).astype(np.int32)
             part_cum = np.pad(np.cumsum(part_strip, axis=1), ((0, 0), (1, 0)))
             for z in levels:
-                cand = self._candidates(h_strip, part_cum, z, rule, hm.cell)
+                cand = self._candidates(h_strip, part_cum, z, rule, hm.cell, heights, strip)
                 if cand is None:
                     continue
                 rows, mids, widths, contact = cand
@@ -190,7 +194,7 @@ class GraspPlanner:
         return Grasp(T, float(width), float(opening), float(angle), float(z), float(dist), float(contact))
 
     @staticmethod
-    def _candidates(h_strip, part_cum, z, rule, cell):
+    def _candidates(h_strip, part_cum, z, rule, cell, heights, strip):
         """Valid runs at TCP height ``z``: (rows, centre columns, widths [m], contact) or None."""
         tip = z - TIP_BELOW_TCP - TIP_CLEARANCE
         occ = h_strip > max(tip, 0.0)
@@ -213,6 +217,14 @@ class GraspPlanner:
         run_top = np.maximum.reduceat(flat, np.c_[rows * n_cols + a, rows * n_cols + b + 1].ravel())[::2]
         # the part's flanks where the pads land: the outermost two cells at each end
         inner_a, inner_b = np.minimum(a + 1, b), np.maximum(b - 1, a)
+        # how much of each pad's width meets the part a few mm in from the run's ends: a flat face or a
+        # wide curve fills it, a corner squeezed across its diagonal does not (and slips)
+        rows_filled = cv2.filter2D(
+            (heights > max(tip, 0.0)).astype(np.float32), -1, strip.astype(np.float32) / strip.size
+        )
+        d = int(round(FACE_DEPTH / cell))
+        ca, cb = np.minimum(a + d, b), np.maximum(b - d, a)
+        face = np.minimum(rows_filled[rows, ca], rows_filled[rows, cb])
         flank = np.minimum(
             np.maximum(flat[rows * n_cols + a], flat[rows * n_cols + inner_a]),
             np.maximum(flat[rows * n_cols + b], flat[rows * n_cols + inner_b]),
@@ -226,6 +238,7 @@ class GraspPlanner:
             & (share >= MIN_PART_SHARE)
             & (run_top >= z + 0.002)
             & (flank >= z - FLANK_TOLERANCE)
+            & (face >= MIN_FACE_FILL)
         )
         if not ok.any():
             return None

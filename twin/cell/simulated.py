@@ -85,6 +85,7 @@ def run_sim_episode(
     observers: Sequence[EpisodeObserver] = (),
     make_observers: Callable[[SimCell, Perception], Sequence[EpisodeObserver]] | None = None,
     time_scale: float = 8.0,
+    faults: Sequence = (),
     on_ready: Callable[[SortingCell], None] | None = None,
 ) -> SimEpisode:
     """Lay out ``classes`` at random (``seed``), sort them, and score the result against the truth.
@@ -117,7 +118,9 @@ def run_sim_episode(
 
             # a shared CI machine can stall the host for a few hundred ms: a calm watchdog
             emulator = stack.enter_context(
-                CabinetEmulator(sim, time_scale=time_scale, config=CabinetConfig(watchdog_timeout=2.0))
+                CabinetEmulator(
+                    sim, time_scale=time_scale, config=CabinetConfig(watchdog_timeout=2.0), faults=tuple(faults)
+                )
             )
             controller = SerialController(emulator.url, allowance=0.2)
             lock = emulator.lock

@@ -1,0 +1,394 @@
+"""The sorting cell: grasp planning, perception, layout, and whole episodes on the sim and serial backends."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from twin.calib.cli import calibrate_handeye_sim
+from twin.calib.convert import DepthConverter
+from twin.calib.store import save_calibration
+from twin.cell.episode import MISSED, PLACED, CellConfig, EpisodeObserver, SortingCell, SpotCounter
+from twin.cell.grasp import GRASP_RULES, GraspPlanner, gripper_yaw
+from twin.cell.layout import CellLayout, sim_layout
+from twin.cell.perception import CELL, HeightMap, Perception
+from twin.cell.report import FrameKeeper, format_summary, summarise
+from twin.cell.simulated import load_perception, run_sim_episode
+from twin.control.ik import ArmIK, top_down_pose
+from twin.detect.cli import SHIPPED_WEIGHTS
+from twin.detect.infer import Detector
+from twin.errors import CalibrationError, CameraError, ConfigError
+from twin.geometry import make_transform, quat_to_mat, rotation_about_z
+from twin.scene.catalog import part_info
+from twin.sim.camera import SimCamera
+from twin.sim.cell import SimCell
+from twin.sim.grasp_trial import READY_QPOS
+
+
+@pytest.fixture(scope="module")
+def detector() -> Detector:
+    return Detector.from_checkpoint(SHIPPED_WEIGHTS)
+
+
+@pytest.fixture(scope="module")
+def calibration(tmp_path_factory) -> str:
+    path = tmp_path_factory.mktemp("cal") / "calibration.json"
+    record, *_ = calibrate_handeye_sim(seed=0)
+    save_calibration(path, record)
+    return path
+
+
+def box_map(size=(60, 60), box=((20, 40), (25, 35)), height=0.03, extra=None) -> HeightMap:
+    """A height map with one box part (rows r0..r1, cols c0..c1) of ``height`` [m] and optional obstacles."""
+    h = np.zeros(size, np.float32)
+    part = np.zeros(size, bool)
+    (r0, r1), (c0, c1) = box
+    h[r0:r1, c0:c1] = height
+    part[r0:r1, c0:c1] = True
+    for (a0, a1), (b0, b1), z in extra or ():
+        h[a0:a1, b0:b1] = z
+    return HeightMap((0.0, 0.0), CELL, h, part)
+
+
+# ---- grasp planner ------------------------------------------------------------------------------
+
+
+def test_grasp_closes_across_the_narrow_side_at_the_centre():
+    # part 40 mm along y (rows 20..40), 20 mm along x (cols 25..35): fingers must close along x
+    g = GraspPlanner().plan(box_map(), "valve")
+    assert g is not None
+    closing = g.T_base_tcp[:2, 1]
+    assert abs(closing[0]) > 0.99  # along x
+    assert g.width == pytest.approx(0.020, abs=0.0025)
+    centre = np.array([(25 + 34) / 2, (20 + 39) / 2]) * CELL
+    assert np.linalg.norm(g.T_base_tcp[:2, 3] - centre) < 0.003
+    assert g.T_base_tcp[2, 2] == pytest.approx(-1.0)  # tool down
+    assert g.height < 0.03 and g.opening > g.width
+
+
+def test_grasp_avoids_a_tall_neighbour_where_the_finger_would_land():
+    # a 60 mm tall block right beside the part along x: closing along x would put a finger on it
+    hm = box_map(extra=[((20, 40), (37, 45), 0.06)])
+    g = GraspPlanner().plan(hm, "valve")
+    assert g is not None
+    assert abs(g.T_base_tcp[:2, 1][1]) > 0.9  # closes along y instead
+
+
+def test_no_grasp_when_neighbours_hem_the_part_in():
+    walls = [
+        ((10, 50), (17, 23), 0.06),
+        ((10, 50), (37, 43), 0.06),
+        ((12, 18), (17, 43), 0.06),
+        ((42, 48), (17, 43), 0.06),
+    ]
+    assert GraspPlanner().plan(box_map(extra=walls), "valve") is None
+
+
+def test_class_rules_limit_the_width():
+    wide = box_map(box=((10, 50), (10, 40)))  # 60 mm wide in x, 80 mm in y
+    assert GraspPlanner().plan(wide, "elbow") is None  # the elbow is gripped across the pipe only
+    assert GRASP_RULES["screwdriver"].min_width > 0.006
+    thin = box_map(box=((10, 50), (28, 31)))  # a 6 mm shaft
+    assert GraspPlanner().plan(thin, "screwdriver") is None
+    assert GraspPlanner().plan(thin, "valve") is not None
+
+
+def test_gripper_yaw_points_the_closing_axis():
+    for angle in np.deg2rad([0, 30, 90, 135]):
+        closing = top_down_pose([0, 0, 0], gripper_yaw(angle))[:2, 1]
+        assert abs(closing @ [np.cos(angle), np.sin(angle)]) == pytest.approx(1.0, abs=1e-9)
+
+
+# ---- perception and layout ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("cls", ["screwdriver", "six_port_valve"])
+def test_localise_and_plan_on_a_rendered_part(cls, detector):
+    info = part_info(cls)
+    T = make_transform(rotation_about_z(0.7) @ quat_to_mat(info.rest_quat), [0.5, 0.05, info.rest_height + 0.001])
+    sim = SimCell.build([cls], poses=[T])
+    with SimCamera(sim, segmentation=False) as cam:
+        frame = cam.capture()
+        perception = Perception(DepthConverter(cam.intrinsics.K, cam.T_base_camera))
+    views = perception.localise(frame, detector.detect(frame.rgb))
+    assert len(views) == 1 and views[0].detection.class_name == cls
+    grasp = GraspPlanner().plan(views[0].height_map, cls)
+    truth = sim.part_pose(0) @ info.T_part_grasp
+    # the vision grasp matches the part's designed grasp: its place, and for the elongated screwdriver the
+    # closing axis across the handle (the six-port valve's round cover can be gripped from any side)
+    assert np.linalg.norm(grasp.T_base_tcp[:2, 3] - truth[:2, 3]) < 0.01
+    if cls == "screwdriver":
+        assert abs(grasp.T_base_tcp[:2, 1] @ truth[:2, 1]) > np.cos(np.deg2rad(20))
+
+
+def test_free_spot_is_clear_of_parts():
+    sim = SimCell.build(["flange_coupling", "valve", "six_port_valve"], seed=3)
+    with SimCamera(sim, segmentation=False) as cam:
+        frame = cam.capture()
+        perception = Perception(DepthConverter(cam.intrinsics.K, cam.T_base_camera))
+    spot = perception.free_spot(frame, sim_layout())
+    assert spot is not None and sim_layout().in_pick_region(spot)
+    for T in sim.part_poses():
+        assert np.linalg.norm(T[:2, 3] - spot[:2]) > 0.07
+
+
+def test_arm_is_out_of_view_where_the_loop_captures():
+    """At the observe pose and above every bin (where frames are taken) no arm or gripper pixel lies over
+    the pick region, and CellLayout.camera_clear agrees."""
+    layout = sim_layout()
+    sim = SimCell.build([])
+    ik = ArmIK()
+    x0, x1, y0, y1 = layout.pick_region
+    with SimCamera(sim) as cam:
+        intr = cam.intrinsics
+        corners = np.array([[x, y, 0.0] for x in (x0, x1) for y in (y0, y1)])
+        T_cb = np.linalg.inv(cam.T_base_camera)
+        uv = intr.project(corners @ T_cb[:3, :3].T + T_cb[:3, 3])
+        u0, v0 = np.clip(uv.min(axis=0), 0, None).astype(int)
+        u1, v1 = np.minimum(uv.max(axis=0), [intr.width - 1, intr.height - 1]).astype(int)
+        arm_geoms = np.flatnonzero(sim.model.geom_bodyid > sim.model.body("table").id)
+        arm_geoms = [g for g in arm_geoms if "bin" not in sim.model.body(sim.model.geom_bodyid[g]).name]
+        targets = [np.array(layout.observe_position)] + [
+            b.release_position(0.0) + [0, 0, 0.06] for b in layout.bins.values()
+        ]
+        for p in targets:
+            assert layout.camera_clear(p)
+            q = ik.solve(top_down_pose(p), READY_QPOS).q
+            sim.data.qpos[sim.arm_qpos_adr] = q
+            import mujoco
+
+            mujoco.mj_forward(sim.model, sim.data)
+            ids = cam.render_geom_ids()[v0 : v1 + 1, u0 : u1 + 1]
+            assert not np.isin(ids, arm_geoms).any(), f"arm seen over the pick region at {p}"
+    assert not layout.camera_clear(np.array([0.5, 0.0, 0.3]))
+
+
+def test_every_bin_release_pose_is_reachable():
+    layout, ik = sim_layout(), ArmIK()
+    for b in layout.bins.values():
+        for k in range(5):
+            p = b.release_position(0.05) + b.release_offset(k, 0.1)
+            assert ik.solve(top_down_pose(p, np.pi / 4), READY_QPOS).converged, (b.cls, k)
+
+
+def test_layout_json_round_trip_and_errors():
+    layout = sim_layout()
+    again = CellLayout.from_json(json.loads(json.dumps(layout.to_json())))
+    assert again == layout
+    assert layout.bin_at(np.array(layout.bins["valve"].centre[:2])) == "valve"
+    assert not layout.in_pick_region(np.array(layout.bins["valve"].centre[:2]))
+    with pytest.raises(ConfigError, match="bins"):
+        CellLayout.from_json({"table_height": 0})
+    with pytest.raises(ConfigError, match="no bin for 'bolt'"):
+        layout.bin_for("bolt")
+
+
+def test_spot_counter():
+    c = SpotCounter(0.02)
+    c.add(np.array([0.5, 0.0, 0.0]))
+    c.add(np.array([0.51, 0.0, 0.0]))
+    assert c.count(np.array([0.505, 0.005, 0.0])) == 2
+    assert c.count(np.array([0.6, 0.0, 0.0])) == 0
+
+
+def test_config_is_checked():
+    with pytest.raises(ConfigError, match="pick_confidence"):
+        CellConfig(pick_confidence=1.5)
+
+
+# ---- episodes -----------------------------------------------------------------------------------
+
+THREE = ["flange_coupling", "elbow", "screwdriver"]
+
+
+def test_short_episode_clears_the_table_into_the_right_bins(detector, calibration):
+    keeper = FrameKeeper()
+    ep = run_sim_episode(THREE, seed=1, detector=detector, calibration=calibration, observers=[keeper])
+    assert ep.record.stop_reason == "table clear"
+    assert ep.truth.final == THREE  # every part in the bin of its own class
+    assert ep.record.placed >= 3
+    summary = summarise([ep.record], [ep.truth])
+    assert summary["truth"]["correct_bin_rate"] == 1.0 and summary["truth"]["sorted_rate"] == 1.0
+    assert "3 of 3 parts in the right bin" in format_summary(summary)
+    assert keeper.first is not None and keeper.last is not None
+
+
+def test_same_loop_through_the_serial_backend(detector, calibration):
+    ep = run_sim_episode(THREE, seed=1, detector=detector, calibration=calibration, backend="serial", time_scale=8.0)
+    assert ep.record.stop_reason == "table clear"
+    assert ep.truth.final == THREE
+
+
+class BumpFirstPart(EpisodeObserver):
+    """A disturbance, not a decision: just before the first grasp closes on its part, that part is
+    pushed 8 cm aside (as if knocked), so the fingers close on nothing."""
+
+    def __init__(self, sim_ref):
+        self.sim_ref = sim_ref
+        self.done = False
+
+    def on_motion(self, name, controller):
+        if name == "descend" and not self.done:
+            sim = self.sim_ref["sim"]
+            tcp = sim.tcp_pose()[:2, 3]
+            i = int(np.argmin([np.linalg.norm(T[:2, 3] - tcp) for T in sim.part_poses()]))
+            T = sim.part_pose(i)
+            T[0, 3] += 0.08 if T[0, 3] < 0.55 else -0.08
+            sim.set_part_pose(i, T)
+            self.done = True
+
+
+def test_a_failed_grasp_is_retried_from_a_new_image(detector, calibration):
+    ref = {}
+
+    def observers(sim, perception):
+        ref["sim"] = sim
+        return [BumpFirstPart(ref)]
+
+    ep = run_sim_episode(
+        ["flange_coupling"], seed=2, detector=detector, calibration=calibration, make_observers=observers
+    )
+    outcomes = [(p.outcome, p.stage) for p in ep.record.picks]
+    assert outcomes[0] == (MISSED, "close")
+    assert outcomes[-1][0] == PLACED and ep.record.frames >= 2
+    assert ep.truth.final == ["flange_coupling"]
+
+
+def decisions(ep):
+    return [(p.cls, p.outcome, np.round(p.grasp.T_base_tcp, 9).tolist()) for p in ep.record.picks]
+
+
+def test_no_decision_reads_ground_truth(detector, calibration, monkeypatch):
+    """The same episode with the simulation's ground truth (part poses, segmentation) falsified for
+    everything except the physics: every decision is the same; only the truth's score changes."""
+    honest = run_sim_episode(THREE, seed=4, detector=detector, calibration=calibration)
+
+    true_pose = SimCell.part_pose
+    monkeypatch.setattr(
+        SimCell, "part_pose", lambda self, i: true_pose(self, i) @ make_transform(np.eye(3), [0.3, 0, 0])
+    )
+    monkeypatch.setattr(SimCell, "part_poses", lambda self: [self.part_pose(i) for i in range(len(self.parts))])
+    capture = SimCamera.capture
+
+    def lying_capture(self, rng=None):
+        frame = capture(self, rng)
+        if frame.segmentation is not None:
+            frame.segmentation = np.roll(frame.segmentation, 100, axis=1)
+        return frame
+
+    monkeypatch.setattr(SimCamera, "capture", lying_capture)
+    fooled = run_sim_episode(THREE, seed=4, detector=detector, calibration=calibration)
+    assert decisions(fooled) == decisions(honest)
+    assert honest.truth.final == THREE and fooled.truth.final != THREE  # the truth did change
+
+
+# ---- bad input ----------------------------------------------------------------------------------
+
+
+def test_missing_or_wrong_calibration_is_refused(tmp_path, calibration):
+    sim = SimCell.build([])
+    with SimCamera(sim, segmentation=False) as cam:
+        with pytest.raises(CalibrationError, match="twin calibrate handeye"):
+            load_perception(tmp_path / "none.json", cam, 0.0)
+        data = json.loads(open(calibration).read())
+        data["cell"] = "another_cell"
+        other = tmp_path / "other.json"
+        other.write_text(json.dumps(data))
+        with pytest.raises(CalibrationError, match="another_cell"):
+            load_perception(other, cam, 0.0)
+
+
+class BlindCamera:
+    """A camera that delivers frames without any depth (a broken depth stream)."""
+
+    def __init__(self, camera):
+        self.camera = camera
+        self.intrinsics = camera.intrinsics
+
+    def capture(self):
+        frame = self.camera.capture()
+        frame.depth = np.zeros_like(frame.depth)
+        return frame
+
+
+def test_a_camera_without_depth_stops_the_cell_and_keeps_the_record(detector, calibration):
+    from twin.control.sim_backend import SimController
+
+    sim = SimCell.build(["valve"], seed=0)
+    keeper = FrameKeeper()
+    with SimCamera(sim, segmentation=False) as cam, SimController(sim=sim) as ctrl:
+        cell = SortingCell(
+            ctrl, BlindCamera(cam), detector, load_perception(calibration, cam, 0.0), sim_layout(), observers=[keeper]
+        )
+        with pytest.raises(CameraError, match="depth"):
+            cell.run()
+        assert not ctrl.status().moving
+    assert keeper.record is not None and keeper.record.stop_reason == "error" and "CameraError" in keeper.record.error
+
+
+def test_a_cabinet_that_drops_out_stops_the_episode(detector, calibration):
+    from twin.control.emulator import Fault, FaultKind
+    from twin.errors import SerialLinkError
+
+    keeper = FrameKeeper()
+    with pytest.raises(SerialLinkError, match="lost the connection"):
+        run_sim_episode(
+            ["valve"],
+            seed=0,
+            detector=detector,
+            calibration=calibration,
+            backend="serial",
+            observers=[keeper],
+            faults=[Fault(FaultKind.DISCONNECT, after=1.0)],
+        )
+    assert keeper.record is not None and "SerialLinkError" in keeper.record.error
+
+
+# ---- the commands ------------------------------------------------------------------------------
+
+
+def test_twin_demo_calibrates_sorts_and_reports(tmp_path, capsys):
+    from twin.cli import main
+
+    out = tmp_path / "demo"
+    assert (
+        main(
+            [
+                "demo",
+                "--classes",
+                "valve",
+                "elbow",
+                "--seed",
+                "3",
+                "--out",
+                str(out),
+                "--json",
+                str(tmp_path / "d.json"),
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    assert "parts placed" in text and "2 of 2 parts in the right bin" in text
+    for name in ("calibration.json", "demo.rrd", "report.md", "first.png", "last.png"):
+        assert (out / name).stat().st_size > 0, name
+    summary = json.loads((tmp_path / "d.json").read_text())
+    assert summary["truth"]["sorted_rate"] == 1.0 and summary["calibration"]["method"] == "REFINED"
+    assert "first.png" in (out / "report.md").read_text()
+
+
+def test_twin_run_bad_input_says_what_to_do(tmp_path, capsys, calibration):
+    from twin.cli import main
+
+    assert main(["run", "--calibration", str(tmp_path / "none.json"), "--out", str(tmp_path / "o")]) == 2
+    assert "twin calibrate handeye" in capsys.readouterr().err
+    assert main(["run", "--camera", "realsense"]) == 2
+    assert "--camera sim" in capsys.readouterr().err
+    assert main(["run", "--calibration", str(calibration), "--weights", str(tmp_path / "w.pt")]) == 2
+    assert "no detector weights" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["run", "--pick-confidence", "2"])
+    assert "expected a number in [0, 1]" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()  # nothing written for a run that never started
