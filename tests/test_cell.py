@@ -292,7 +292,7 @@ def test_missing_or_wrong_calibration_is_refused(tmp_path, calibration):
     with SimCamera(sim, segmentation=False) as cam:
         with pytest.raises(CalibrationError, match="twin calibrate handeye"):
             load_perception(tmp_path / "none.json", cam, 0.0)
-        data = json.loads(open(calibration).read())
+        data = json.loads(calibration.read_text())
         data["cell"] = "another_cell"
         other = tmp_path / "other.json"
         other.write_text(json.dumps(data))

@@ -52,6 +52,9 @@ from twin.sim.grasp_trial import READY_QPOS
 
 #: Height [m] the empty gripper rises straight up after releasing a part, before it moves on.
 RETREAT_HEIGHT = 0.06
+#: Time [s] past its planned end after which a motion that may meet resistance counts as blocked (short:
+#: the servos press hard against whatever stops them).
+BLOCKED_AFTER = 0.3
 #: Joint tolerances [rad] at which a motion counts as arrived: descents, and moves through free space.
 ARRIVE_TOLERANCE = 5e-3
 FREE_TOLERANCE = 2e-2
@@ -690,7 +693,7 @@ class SortingCell:
             sent = self.controller.move_joints(trajectory, speed=self.config.speed if speed is None else speed)
         except SafetyLimitError as exc:
             raise MotionError(f"the {name} motion was refused by the safety layer: {exc}") from exc
-        timeout = sent.duration + (1.0 if may_block else 10.0)
+        timeout = sent.duration + (BLOCKED_AFTER if may_block else 10.0)
         tolerance = ARRIVE_TOLERANCE if name == "descend" else FREE_TOLERANCE
         return self._wait(name, timeout=timeout, may_block=may_block, tolerance=tolerance)
 
