@@ -17,7 +17,7 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 demo: setup
-	$(VENV)/bin/twin scene --parts 12 --seed 0 --out out/scene --rerun out/scene.rrd --json out/scene.json
+	$(VENV)/bin/twin demo --seed 0 --out out/demo --json out/demo.json
 
 test: setup
 	$(PY) -m pytest -q

@@ -392,3 +392,38 @@ def test_twin_run_bad_input_says_what_to_do(tmp_path, capsys, calibration):
         main(["run", "--pick-confidence", "2"])
     assert "expected a number in [0, 1]" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()  # nothing written for a run that never started
+
+
+def test_real_cell_needs_port_and_camera_driver(tmp_path, capsys, calibration):
+    from twin.cli import main
+
+    assert main(["run", "--backend", "serial", "--camera", "realsense", "--calibration", str(calibration)]) == 2
+    assert "--port /dev/ttyUSB0" in capsys.readouterr().err
+    args = ["run", "--backend", "serial", "--camera", "realsense", "--port", "socket://127.0.0.1:1"]
+    assert main([*args, "--calibration", str(calibration)]) == 2
+    assert "pip install" in capsys.readouterr().err  # no pyrealsense2 here: says how to get it
+
+
+def test_an_interrupted_episode_is_still_written(tmp_path, detector, calibration):
+    import argparse
+
+    from twin.cell.cli import _save_partial
+
+    keeper = FrameKeeper()
+    with pytest.raises(CameraError):
+        from twin.control.sim_backend import SimController
+
+        sim = SimCell.build(["valve"], seed=0)
+        with SimCamera(sim, segmentation=False) as cam, SimController(sim=sim) as ctrl:
+            SortingCell(
+                ctrl,
+                BlindCamera(cam),
+                detector,
+                load_perception(calibration, cam, 0.0),
+                sim_layout(),
+                observers=[keeper],
+            ).run()
+    args = argparse.Namespace(out=tmp_path / "out", json=tmp_path / "partial.json")
+    _save_partial(args, keeper, [], "twin run")
+    saved = json.loads((tmp_path / "partial.json").read_text())
+    assert "CameraError" in saved["episode"]["error"] and (tmp_path / "out" / "report.md").exists()

@@ -71,6 +71,20 @@ def _finish(args, summary: dict, keeper, files: list[Path], title: str) -> dict:
     return summary
 
 
+def _save_partial(args, keeper, files: list[Path], title: str) -> None:
+    """After an error: the episode so far into the report and --json (the error is in the record)."""
+    from twin.cell.report import summarise
+    from twin.fileio import write_json_atomic
+
+    if keeper.record is None:
+        return
+    summary = _finish(args, summarise([keeper.record]), keeper, files, title)
+    summary["episode"] = keeper.record.to_dict()
+    if args.json:
+        write_json_atomic(args.json, summary)
+    print(f"twin: the episode so far is saved ({', '.join(summary['files']) or 'no files'})", file=sys.stderr)
+
+
 def _summary_text(summary: dict) -> str:
     """What `twin run` / `twin demo` print on success (the full figures go to --json)."""
     from twin.cell.report import format_summary
@@ -117,8 +131,7 @@ def _sim_episode(args, detector, calibration: Path, backend: str, title: str) ->
                 on_ready=register,
             )
         except TwinError:
-            if keeper.record is not None:  # save what the episode did before it failed
-                _finish(args, summarise([keeper.record]), keeper, files, title)
+            _save_partial(args, keeper, files, title)  # what the episode did before it failed
             raise
     summary = summarise([episode.record], [episode.truth])
     summary = {"command": title.split()[1], "seed": args.seed, **summary, "episode": episode.to_dict()}
@@ -203,8 +216,7 @@ def _real_episode(args, detector) -> dict:
         try:
             record = cell.run()
         except TwinError:
-            if keeper.record is not None:
-                _finish(args, summarise([keeper.record]), keeper, files, "twin run")
+            _save_partial(args, keeper, files, "twin run")
             raise
     summary = {"command": "run", **summarise([record]), "episode": record.to_dict()}
     return _finish(args, summary, keeper, files, "twin run")

@@ -54,7 +54,7 @@ from twin.sim.grasp_trial import READY_QPOS
 RETREAT_HEIGHT = 0.06
 #: Time [s] past its planned end after which a motion that may meet resistance counts as blocked (short:
 #: the servos press hard against whatever stops them).
-BLOCKED_AFTER = 0.3
+BLOCKED_AFTER = 0.6
 #: Joint tolerances [rad] at which a motion counts as arrived: descents, and moves through free space.
 ARRIVE_TOLERANCE = 5e-3
 FREE_TOLERANCE = 2e-2
@@ -103,7 +103,7 @@ class CellConfig:
     max_picks: int = 60
     max_failures: int = 5
     max_attempts_per_part: int = 3
-    same_spot: float = 0.02
+    same_spot: float = 0.03
     settle_time: float = 0.4
     max_set_asides: int = 2
 
