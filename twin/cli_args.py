@@ -25,3 +25,14 @@ def int_at_least(minimum: int) -> Callable[[str], int]:
 
     parse.__name__ = f"int_at_least_{minimum}"  # argparse names the type in some messages
     return parse
+
+
+def fraction(text: str) -> float:
+    """A number in [0, 1], or an argparse error naming the bad text."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value}")
+    return value

@@ -8,20 +8,10 @@ import signal
 import sys
 from pathlib import Path
 
-from twin.cli_args import int_at_least, whole_number
+from twin.cli_args import fraction, int_at_least, whole_number
 
 #: Camera choices of `twin run`.
 CAMERAS = ("sim", "realsense")
-
-
-def _probability(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value}")
-    return value
 
 
 def _load_detector(weights: Path):
@@ -233,9 +223,10 @@ def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
     p.add_argument("--weights", type=Path, help="detector checkpoint (default: the shipped YOLOv5s-I)")
     p.add_argument(
         "--pick-confidence",
-        type=_probability,
-        default=0.7,
-        help="lowest detection score sorted by its class (default 0.7; below, parts are set aside and looked at again)",
+        type=fraction,
+        default=0.6,
+        help="lowest detection score sorted by its class (default 0.6, higher for the tee valve 0.8, flange "
+        "0.75, valve 0.7; below, parts are set aside and looked at again)",
     )
     p.add_argument("--grip-force", type=float, default=40.0, help="squeeze force per finger [N] (default 40)")
     p.add_argument("--max-picks", type=int_at_least(1), default=60, help="pick attempts before stopping (default 60)")

@@ -11,7 +11,7 @@ One pick:
 1. From the observe pose (the arm out of the camera's view of the table) take a frame, detect, and
    localise every detection with depth and the hand-eye calibration. Detections of classes the cell
    has no bin for, outside the pick region (in a bin, off the table) or with no foreground are ignored.
-2. Choose a part: confident detections only (score >= ``pick_confidence``; below it the class is too
+2. Choose a part: confident detections only (score >= the class's pick threshold; below it the class is too
    uncertain to sort), least covered by other boxes first, then the highest first (a part lying on
    another comes off before it), then the most confident. The first whose height map holds a free,
    valid grasp and whose pick motion is reachable is taken; the others are reported and retried from
@@ -50,6 +50,12 @@ from twin.errors import CameraError, MotionError, SafetyLimitError, TwinError, U
 from twin.geometry import rotation_about_z
 from twin.sim.grasp_trial import READY_QPOS
 
+#: Pick thresholds above the floor for the classes the shipped detector confuses, measured on 150
+#: development tables (seeds 200..499, one frame each, detections matched to the true parts at IoU
+#: 0.5): predicted tee valves that are valves 3.7 % at score >= 0.7, 1.4 % at >= 0.8 (0 of 54 isolated
+#: ones); flange couplings that are elbows 0.3 % at >= 0.7, none at >= 0.75; valves 0.5 % at >= 0.7.
+#: Elbows, screwdrivers and six-port valves: no error at >= 0.6.
+CLASS_PICK_CONFIDENCE = {"tee_valve": 0.8, "flange_coupling": 0.75, "valve": 0.7}
 #: Height [m] the empty gripper rises straight up after releasing a part, before it moves on.
 RETREAT_HEIGHT = 0.06
 #: Time [s] past its planned end after which a motion that may meet resistance counts as blocked (short:
@@ -78,7 +84,9 @@ class CellConfig:
     """Settings of the sorting loop.
 
     Attributes:
-        pick_confidence: Lowest detection score whose class is trusted for sorting.
+        pick_confidence: Lowest detection score whose class is trusted for sorting (the floor for all
+            classes).
+        class_confidence: Higher thresholds for classes the detector confuses (see CLASS_PICK_CONFIDENCE).
         grip_force: Squeeze force per finger [N].
         min_held_opening: Finger opening [m] below which the gripper holds nothing.
         approach_clearance: Height [m] of the approach / lift point above the grasp.
@@ -93,7 +101,8 @@ class CellConfig:
         settle_time: Time [s] the gripper is given to open or close.
     """
 
-    pick_confidence: float = 0.7
+    pick_confidence: float = 0.6
+    class_confidence: dict[str, float] = field(default_factory=lambda: dict(CLASS_PICK_CONFIDENCE))
     grip_force: float = 40.0
     min_held_opening: float = 0.004
     approach_clearance: float = 0.08
@@ -106,6 +115,10 @@ class CellConfig:
     same_spot: float = 0.03
     settle_time: float = 0.4
     max_set_asides: int = 2
+
+    def confidence_for(self, cls: str) -> float:
+        """Pick threshold of class ``cls``: the floor, or the class's own if higher."""
+        return max(self.pick_confidence, self.class_confidence.get(cls, 0.0))
 
     def __post_init__(self):
         checks = {
@@ -407,10 +420,11 @@ class SortingCell:
             tried = failed.count(v.position)
             if tried >= cfg.max_attempts_per_part:
                 left.append(_left(v, f"{tried} failed attempts"))
-            elif v.detection.score >= cfg.pick_confidence:
+            elif v.detection.score >= cfg.confidence_for(v.detection.class_name):
                 sure.append(v)
             elif set_aside.count(v.position) >= cfg.max_set_asides:
-                left.append(_left(v, f"class uncertain (score {v.detection.score:.2f} < {cfg.pick_confidence})"))
+                need = cfg.confidence_for(v.detection.class_name)
+                left.append(_left(v, f"class uncertain (score {v.detection.score:.2f} < {need})"))
             else:
                 unsure.append(v)
 
@@ -508,7 +522,7 @@ class SortingCell:
             return
         # lift and carry as one motion (a part lost on the way shows when the arm arrives)
         if pick.set_aside_to is not None:
-            self._place(pick, [self._set_aside_pose(pick, plan)], lead_in=plan.lift)
+            self._place(pick, self._set_aside_poses(pick, plan), lead_in=plan.lift)
         else:
             self._place(pick, self._bin_poses(pick.cls, pick, plan), verify=view, lead_in=plan.lift)
 
@@ -524,11 +538,18 @@ class SortingCell:
             self._wait("stop", timeout=2.0, may_block=True)
             self._run("observe", plan_joint_move_to(ctrl, self._observe_move(ctrl.read_joints()).end, 0.3))
 
-    def _set_aside_pose(self, pick: PickRecord, plan) -> np.ndarray:
-        T = plan.T_grasp.copy()
-        T[:2, 3] = pick.set_aside_to[:2]
-        T[2, 3] += 0.004  # the part was held this high above what it lay on: put it down just above
-        return T
+    def _set_aside_poses(self, pick: PickRecord, plan) -> list[np.ndarray]:
+        """Where an unsure part is put down, best first: on the free spot, turned a quarter turn about the
+        vertical (the detector then sees it in another orientation, not only without neighbours) one way
+        or the other, or unturned where the wrist cannot turn further."""
+        poses = []
+        for turn in (np.pi / 2, -np.pi / 2, 0.0):
+            T = plan.T_grasp.copy()
+            T[:3, :3] = rotation_about_z(turn) @ T[:3, :3]
+            T[:2, 3] = pick.set_aside_to[:2]
+            T[2, 3] += 0.004  # the part was held this high above what it lay on: put it down just above
+            poses.append(T)
+        return poses
 
     def _bin_poses(self, cls: str, pick: PickRecord, plan) -> list[np.ndarray]:
         """Release poses over the bin of ``cls``: low (the held part's underside just clears the walls or
@@ -564,7 +585,7 @@ class SortingCell:
             if other:  # a neighbour of another class vanished with it: both may hang in the fingers
                 return None, f"target and the {other[0].detection.class_name} beside it left the table together"
             return target.detection.class_name, "target left the table"
-        sure = [v for v in gone if v.detection.score >= self.config.pick_confidence]
+        sure = [v for v in gone if v.detection.score >= self.config.confidence_for(v.detection.class_name)]
         if len(gone) == 1 and len(sure) == 1:
             return sure[
                 0
@@ -620,10 +641,21 @@ class SortingCell:
                 raise MotionError(f"cannot reach the place pose for the {pick.cls} part: {why}")
             # the wrist cannot turn there from here: put the part down on the table and start again
             pick.set_aside_to, pick.note = spot, f"place pose unreachable ({why}); set aside"
-            self._place(pick, [self._set_aside_pose(pick, self._pick_plan)], lead_in=lead_in)
+            self._place(pick, self._set_aside_poses(pick, self._pick_plan), lead_in=lead_in)
             return
         carry = place.approach if lead_in is None else lead_in.then(place.approach)
-        self._run("transfer", carry, speed=speed)
+        if not self._run("transfer", carry, speed=speed, may_block=True):
+            # the arm or the part met something on the way: go back the way it came (that was free), put
+            # the part down over the table there, and start again from a frame
+            pick.outcome, pick.stage = DROPPED, "transfer (blocked)"
+            ctrl.stop()
+            self._wait("stop", timeout=2.0, may_block=True)
+            if self._run(
+                "lift", plan_joint_move_to(ctrl, carry.start if lead_in is None else lead_in.end, 0.3), may_block=True
+            ):
+                ctrl.open_gripper()
+                self._wait("release", may_block=True)
+            return
         if ctrl.read_gripper() < cfg.min_held_opening:
             pick.outcome, pick.stage = DROPPED, "transfer"
             return
@@ -635,7 +667,7 @@ class SortingCell:
                 if held is None:
                     pick.set_aside_to = self.perception.free_spot(frame, self.layout)
                     if pick.set_aside_to is not None:
-                        self._place(pick, [self._set_aside_pose(pick, self._pick_plan)])
+                        self._place(pick, self._set_aside_poses(pick, self._pick_plan))
                         return
                     held = pick.cls  # nowhere to put it down: the detected class's bin is the best guess
                 self._place(pick, self._bin_poses(held, pick, place))

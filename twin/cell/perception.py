@@ -125,8 +125,9 @@ class Perception:
         return [self._view(frame, d, float(o)) for d, o in zip(detections, overlaps, strict=True)]
 
     def free_spot(self, frame: Frame, layout, exclude: np.ndarray | None = None) -> np.ndarray | None:
-        """The point of the pick region farthest from anything on the table (base frame, z = table) [m],
-        at least SPOT_CLEARANCE from everything and ``exclude`` (the part being moved); None if no such spot.
+        """A free point of the pick region (base frame, z = table) [m]: at least SPOT_CLEARANCE from
+        everything on the table; the one nearest ``exclude`` (the part being moved) beyond that clearance
+        plus 3 cm, or the freest one without it; None if there is no such spot.
 
         Args:
             frame: The current frame (its depth shows what lies on the table).
@@ -148,9 +149,21 @@ class Perception:
                 free[c[1], c[0]] = 0
         free = np.pad(free, 1)  # outside the region counts as taken
         dist = cv2.distanceTransform(free, cv2.DIST_L2, 5)[1:-1, 1:-1] * SPOT_CELL
-        r, c = np.unravel_index(int(np.argmax(dist)), dist.shape)
-        if dist[r, c] < SPOT_CLEARANCE:
+        ok = dist >= SPOT_CLEARANCE
+        if not ok.any():
             return None
+        if exclude is None:
+            r, c = np.unravel_index(int(np.argmax(dist)), dist.shape)
+        else:
+            # the free spot nearest the part (a short carry), but far enough to leave its neighbours behind
+            rows, cols = np.nonzero(ok)
+            xy = np.c_[x0 + (cols + 0.5) * SPOT_CELL, y0 + (rows + 0.5) * SPOT_CELL]
+            d = np.linalg.norm(xy - np.asarray(exclude)[:2], axis=1)
+            d = np.where(d < SPOT_CLEARANCE + 0.03, np.inf, d)
+            if not np.isfinite(d).any():
+                return None
+            i = int(np.argmin(d))
+            r, c = rows[i], cols[i]
         return np.array([x0 + (c + 0.5) * SPOT_CELL, y0 + (r + 0.5) * SPOT_CELL, self.table_height])
 
     def _view(self, frame: Frame, det: Detection, overlap: float) -> PartView:

@@ -7,22 +7,12 @@ import statistics
 import time
 from pathlib import Path
 
-from twin.cli_args import int_at_least
+from twin.cli_args import fraction, int_at_least
 from twin.errors import CheckpointError, ConfigError
 
 _positive = int_at_least(1)
 
 SHIPPED_WEIGHTS = Path(__file__).resolve().parent / "weights" / "yolov5s-i.pt"
-
-
-def _fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
-    if not 0 <= v <= 1:
-        raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {v}")
-    return v
 
 
 def _weights_help() -> str:
@@ -106,8 +96,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("images", nargs="+", type=Path, help="image files (PNG/JPEG)")
     p.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help=_weights_help())
     p.add_argument("--onnx", type=Path, help="run this ONNX model with ONNX Runtime instead of --weights")
-    p.add_argument("--conf", type=_fraction, default=0.25, help="score threshold (default 0.25)")
-    p.add_argument("--iou", type=_fraction, default=0.45, help="NMS IoU (default 0.45)")
+    p.add_argument("--conf", type=fraction, default=0.25, help="score threshold (default 0.25)")
+    p.add_argument("--iou", type=fraction, default=0.45, help="NMS IoU (default 0.45)")
     p.add_argument("--imgsz", type=_positive, help="letterbox size in px (default: the checkpoint's)")
     p.add_argument("--save-vis", type=Path, metavar="DIR", help="write images with the detections drawn here")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
