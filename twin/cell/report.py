@@ -99,7 +99,10 @@ def summarise(records: list[EpisodeRecord], truths: list[EpisodeTruth] | None = 
             for k, counts in t.detection.items():
                 det[k].add(counts)
         mis = Counter(
-            f"{c} -> {f}" for t in truths for c, f in zip(t.classes, t.final, strict=True) if f not in (c, "table")
+            f"{c} -> {f}"
+            for t in truths
+            for c, f in zip(t.classes, t.final, strict=True)
+            if f not in (c, "table", "floor")
         )
         out["truth"] = {
             "parts": parts,
