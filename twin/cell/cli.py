@@ -241,7 +241,7 @@ def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from twin.cell.simulated import EPISODE_BACKENDS
+    from twin.control.backends import BACKENDS  # light: keeps `twin --help` fast
 
     r = sub.add_parser(
         "run",
@@ -250,7 +250,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--camera sim: the same through the serial protocol against an emulated cabinet. --backend serial --port "
         "DEV --camera realsense: a real cell. Needs a hand-eye calibration file (`twin calibrate handeye`).",
     )
-    r.add_argument("--backend", choices=EPISODE_BACKENDS, default="sim", help="controller backend (default sim)")
+    r.add_argument("--backend", choices=tuple(BACKENDS), default="sim", help="controller backend (default sim)")
     r.add_argument("--camera", choices=CAMERAS, default="sim", help="camera (default sim)")
     r.add_argument("--port", help="serial port or pyserial URL of a real cabinet (with --camera realsense)")
     r.add_argument(

@@ -191,6 +191,8 @@ def write_report(out: Path, summary: dict, keeper: FrameKeeper, *, title: str = 
         ]
         for p in record.picks:
             stage = f" ({p.stage})" if p.stage else ""
+            if p.note and p.note != "target left the table":
+                stage += f": {p.note}"
             text.append(
                 f"| {p.index + 1} | {p.cls} | {p.score:.2f} | {p.outcome}{stage} | {p.grasp.width * 1000:.0f} |"
                 f" {p.sim_time:.1f} |"

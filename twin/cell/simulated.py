@@ -21,13 +21,14 @@ from twin.cell.episode import CellConfig, EpisodeObserver, EpisodeRecord, Sortin
 from twin.cell.layout import sim_layout
 from twin.cell.perception import Perception
 from twin.cell.truth import EpisodeTruth, SimTruth
+from twin.control.backends import BACKENDS
 from twin.errors import CalibrationError, ConfigError
 from twin.scene.catalog import PART_CLASSES
 from twin.sim.camera import SimCamera
 from twin.sim.cell import SimCell
 
-#: Controller backends an episode can run on.
-EPISODE_BACKENDS = ("sim", "serial")
+#: Controller backends an episode on the simulated cell can run on (all registered ones: sim, serial).
+EPISODE_BACKENDS = tuple(BACKENDS)
 
 
 def random_classes(
