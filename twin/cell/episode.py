@@ -74,7 +74,7 @@ SAME_PART_IOU = 0.6
 NEIGHBOUR_RADIUS = 0.1
 #: TCP height [m] of the point above a bin that the arm carries a part to, before it goes straight down:
 #: high enough that a hanging part clears the walls and the piles of the bins it passes.
-TRANSFER_HEIGHT = 0.24
+TRANSFER_HEIGHT = 0.20
 #: Outcomes of one pick attempt.
 PLACED, SET_ASIDE, MISSED, DROPPED = "placed", "set_aside", "missed", "dropped"
 
