@@ -8,19 +8,23 @@ the episode.
 
 One pick:
 
-1. From the observe pose (the arm out of the camera's view of the table) take a frame, detect, and
-   localise every detection with depth and the hand-eye calibration. Detections of classes the cell
-   has no bin for, outside the pick region (in a bin, off the table) or with no foreground are ignored.
-2. Choose a part: confident detections only (score >= the class's pick threshold; below it the class is too
-   uncertain to sort), least covered by other boxes first, then the highest first (a part lying on
-   another comes off before it), then the most confident. The first whose height map holds a free,
-   valid grasp and whose pick motion is reachable is taken; the others are reported and retried from
-   the next frame.
-3. Approach above the grasp, open to the planned opening, descend on a straight line, close with the
-   grip force, and check the fingers stopped on something (opening >= ``min_held_opening``). A miss opens,
-   lifts and counts a failed attempt for that spot.
-4. Lift, check the part is still held, move over the bin of its class, check again, release.
-5. Back to the observe pose and re-capture (the scene changed).
+1. From a pose where the arm is out of the camera's view of the table (the observe pose, or over a bin
+   row after a place) take a frame, detect, and localise every detection with depth and the hand-eye
+   calibration. Detections of classes the cell has no bin for, outside the pick region (in a bin, off
+   the table) or with no foreground are ignored.
+2. Choose a part: detections at or above their class's pick threshold (below it the class is too
+   uncertain to sort) in this order: parts that may lie under another last, then least covered by
+   other boxes, then the highest (a part lying on another comes off before it), then the most
+   confident. The first whose height map holds a free, valid grasp and whose pick motion is reachable
+   is taken; the others are reported and looked at again in the next frame. When no confident part can
+   be picked, an unsure one is set aside instead: put down alone on a free spot, turned a quarter turn.
+3. Approach and descend (one motion), close with the grip force, and check the fingers stopped on
+   something (opening >= ``min_held_opening``). A miss or a blocked descent opens, backs off and counts
+   a failed attempt for that spot.
+4. Lift and carry over the bin of its class (one motion); check the part is still held; take a frame
+   there (the arm is out of view) to check the detected part is the one that left the table, and if
+   not re-route the held part or set it aside.
+5. Straight down into the bin, release, straight up; the next frame is taken there.
 
 The episode ends when no detection is left on the table, when only parts the cell cannot sort are left
 (unreachable, no free grasp, unsure class, too many failed attempts), after ``max_failures`` failed
@@ -152,7 +156,8 @@ class PickRecord:
         position: Localised part position [m] (base frame).
         grasp: The grasp used.
         outcome: "placed", "set_aside" (an unsure part put down alone on the table), "missed" or "dropped".
-        stage: Where a failure showed ("close", "lift", "transfer"), None when placed.
+        stage: Where a failure showed ("descend (blocked)", "close", "transfer", "transfer (blocked)"),
+            None when placed or set aside.
         held_opening: Finger opening [m] measured after closing.
         sim_time: Backend clock time [s] the attempt took (arm moves and gripper).
         wall_time: Wall-clock time [s] of the attempt, perception of its frame included.
