@@ -54,11 +54,11 @@ from twin.errors import CameraError, MotionError, SafetyLimitError, TwinError, U
 from twin.geometry import rotation_about_z
 from twin.sim.grasp_trial import READY_QPOS
 
-#: Pick thresholds above the floor for the classes the shipped detector confuses, measured on 150
-#: development tables (seeds 200..499, one frame each, detections matched to the true parts at IoU
-#: 0.5): predicted tee valves that are valves 3.7 % at score >= 0.7, 1.4 % at >= 0.8 (0 of 54 isolated
-#: ones); flange couplings that are elbows 0.3 % at >= 0.7, none at >= 0.75; valves 0.5 % at >= 0.7.
-#: Elbows, screwdrivers and six-port valves: no error at >= 0.6.
+#: Pick thresholds above the floor for the classes the shipped detector confuses, measured by
+#: benchmarks/bench_class_confidence.py on 300 development tables (seeds 200..499, one frame each,
+#: detections matched to the true parts at IoU 0.5): predicted tee valves that are valves 3.7 % at
+#: score >= 0.7, 1.4 % at >= 0.8 (0 of 54 isolated ones); flange couplings that are elbows 0.3 % at
+#: >= 0.7, none at >= 0.75; valves 0.5 % at >= 0.7. Elbows, screwdrivers, six-port valves: none at >= 0.6.
 CLASS_PICK_CONFIDENCE = {"tee_valve": 0.8, "flange_coupling": 0.75, "valve": 0.7}
 #: Height [m] the empty gripper rises straight up after releasing a part, before it moves on.
 RETREAT_HEIGHT = 0.06
