@@ -116,6 +116,7 @@ def _sim_episode(args, detector, calibration: Path, backend: str, title: str) ->
                 calibration=calibration,
                 config=_config(args),
                 backend=backend,
+                time_scale=getattr(args, "time_scale", 1.0),
                 observers=[keeper, ProgressPrinter()],
                 make_observers=make_observers,
                 on_ready=register,
