@@ -427,3 +427,18 @@ def test_an_interrupted_episode_is_still_written(tmp_path, detector, calibration
     _save_partial(args, keeper, [], "twin run")
     saved = json.loads((tmp_path / "partial.json").read_text())
     assert "CameraError" in saved["episode"]["error"] and (tmp_path / "out" / "report.md").exists()
+
+
+def test_twin_run_on_the_serial_backend(tmp_path, capsys, calibration):
+    from twin.cli import main
+
+    args = ["run", "--backend", "serial", "--time-scale", "8", "--classes", "flange_coupling", "--seed", "1"]
+    assert (
+        main(
+            [*args, "--calibration", str(calibration), "--out", str(tmp_path / "o"), "--json", str(tmp_path / "r.json")]
+        )
+        == 0
+    )
+    summary = json.loads((tmp_path / "r.json").read_text())
+    assert summary["truth"]["correct_bin"] == 1 and summary["episode"]["stop_reason"] == "table clear"
+    assert "1 of 1 parts in the right bin" in capsys.readouterr().out

@@ -116,7 +116,7 @@ def _sim_episode(args, detector, calibration: Path, backend: str, title: str) ->
                 calibration=calibration,
                 config=_config(args),
                 backend=backend,
-                time_scale=getattr(args, "time_scale", 1.0),
+                time_scale=getattr(args, "time_scale", 1.0),  # `twin demo` has no emulator
                 observers=[keeper, ProgressPrinter()],
                 make_observers=make_observers,
                 on_ready=register,
@@ -259,6 +259,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=Path,
         default=Path("calibration.json"),
         help="hand-eye calibration file (default calibration.json)",
+    )
+    r.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        help="--backend serial --camera sim: the emulated cabinet's time per wall second (default 1: real "
+        "time; the loop's cell time is the host's clock, as on a real cell)",
     )
     r.add_argument(
         "--layout", type=Path, help="cell layout JSON of a real cell (pick region, bins; default: the sim's)"
