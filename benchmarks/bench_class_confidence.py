@@ -34,6 +34,7 @@ def _tables(seeds: list[int]) -> list[tuple[str, str | None, float, float]]:
     from twin.cell.perception import box_overlaps
     from twin.cell.simulated import random_classes
     from twin.data.labels import mask_boxes
+    from twin.detect.boxes import box_iou_matrix
     from twin.detect.cli import SHIPPED_WEIGHTS
     from twin.detect.infer import Detector
     from twin.sim.camera import SimCamera
@@ -54,17 +55,12 @@ def _tables(seeds: list[int]) -> list[tuple[str, str | None, float, float]]:
                 truth.append(((x, y, x + w, y + h), classes[i]))
         dets = detector.detect(frame.rgb)
         overlaps = box_overlaps(np.array([d.box for d in dets], float).reshape(-1, 4))
+        true_boxes = torch.tensor([b for b, _ in truth], dtype=torch.float64).reshape(-1, 4)
         for d, ov in zip(dets, overlaps, strict=True):
             if d.score < 0.5:
                 continue
-            best, best_cls = 0.0, None
-            for (x1, y1, x2, y2), c in truth:
-                ix = max(0.0, min(d.box[2], x2) - max(d.box[0], x1))
-                iy = max(0.0, min(d.box[3], y2) - max(d.box[1], y1))
-                inter = ix * iy
-                iou = inter / ((d.box[2] - d.box[0]) * (d.box[3] - d.box[1]) + (x2 - x1) * (y2 - y1) - inter)
-                if iou > best:
-                    best, best_cls = iou, c
+            iou = box_iou_matrix(torch.tensor([d.box], dtype=torch.float64), true_boxes)[0]
+            best, best_cls = (float(iou.max()), truth[int(iou.argmax())][1]) if len(truth) else (0.0, None)
             rows.append((d.class_name, best_cls if best >= 0.5 else None, float(d.score), float(ov)))
     return rows
 

@@ -41,6 +41,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 from twin.camera import Camera, Frame
 from twin.cell.grasp import Grasp, GraspPlanner
@@ -50,6 +51,7 @@ from twin.control.controller import Controller
 from twin.control.ik import ArmIK, top_down_pose
 from twin.control.motions import plan_pick, solve_or_raise
 from twin.control.trajectory import JointTrajectory, plan_joint_move
+from twin.detect.boxes import box_iou_matrix
 from twin.errors import CameraError, MotionError, SafetyLimitError, TwinError, UnreachableError
 from twin.geometry import rotation_about_z
 from twin.sim.grasp_trial import READY_QPOS
@@ -820,11 +822,8 @@ def _same_part(a: PartView, b: PartView) -> bool:
     """Whether two detections from different frames are the same part lying where it was."""
     if a.detection.class_name != b.detection.class_name:
         return False
-    x1, y1, x2, y2 = a.detection.box
-    u1, v1, u2, v2 = b.detection.box
-    ix, iy = max(0.0, min(x2, u2) - max(x1, u1)), max(0.0, min(y2, v2) - max(y1, v1))
-    inter = ix * iy
-    return inter / ((x2 - x1) * (y2 - y1) + (u2 - u1) * (v2 - v1) - inter) >= SAME_PART_IOU
+    boxes = torch.tensor([a.detection.box, b.detection.box], dtype=torch.float64)
+    return float(box_iou_matrix(boxes[:1], boxes[1:])[0, 0]) >= SAME_PART_IOU
 
 
 def _left(view: PartView, why: str) -> dict:

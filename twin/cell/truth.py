@@ -10,12 +10,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 
 from twin.camera import Frame
 from twin.cell.episode import EpisodeObserver, EpisodeRecord, PickRecord
 from twin.cell.layout import CellLayout
 from twin.cell.perception import PartView
 from twin.data.labels import mask_boxes
+from twin.detect.boxes import box_iou_matrix
 from twin.sim.cell import SimCell
 
 #: A part counts as visible in a frame (so a detector should find it) with at least this many pixels.
@@ -24,18 +26,6 @@ MIN_VISIBLE_PIXELS = 200
 MATCH_IOU = 0.5
 #: Below this height [m] a part is on the table or in a bin, not on the floor (0.8 m below).
 FLOOR_BELOW = -0.1
-
-
-def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU matrix of boxes a (N, 4) and b (M, 4), xyxy."""
-    x1 = np.maximum(a[:, None, 0], b[None, :, 0])
-    y1 = np.maximum(a[:, None, 1], b[None, :, 1])
-    x2 = np.minimum(a[:, None, 2], b[None, :, 2])
-    y2 = np.minimum(a[:, None, 3], b[None, :, 3])
-    inter = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
-    area_a = (a[:, 2] - a[:, 0]) * (a[:, 3] - a[:, 1])
-    area_b = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
-    return inter / np.maximum(area_a[:, None] + area_b[None, :] - inter, 1e-9)
 
 
 @dataclass
@@ -170,7 +160,7 @@ def _match(dets, gt_boxes: np.ndarray, gt_classes: list[str]) -> DetectionCounts
         counts.fn = len(gt_boxes)
         return counts
     pred = np.array([d.box for d in dets], float)
-    iou = _iou(pred, gt_boxes) if len(gt_boxes) else np.zeros((len(dets), 0))
+    iou = box_iou_matrix(torch.from_numpy(pred), torch.from_numpy(gt_boxes)).numpy()
     for i in np.argsort([-d.score for d in dets]):
         same = np.array([c == dets[i].class_name for c in gt_classes], bool) & ~used
         cand = np.where(same, iou[i], 0.0) if len(gt_boxes) else np.zeros(0)
