@@ -328,6 +328,42 @@ def test_a_camera_without_depth_stops_the_cell_and_keeps_the_record(detector, ca
     assert keeper.record is not None and keeper.record.stop_reason == "error" and "CameraError" in keeper.record.error
 
 
+class BoxOver:
+    """Stands in for the detector: one confident box around the given pixels."""
+
+    def __init__(self, mask: np.ndarray, cls: str = "elbow"):
+        from twin.detect.infer import Detection
+
+        rows, cols = np.nonzero(mask)
+        box = (float(cols.min()), float(rows.min()), float(cols.max() + 1), float(rows.max() + 1))
+        self.detection = Detection(3, cls, 0.95, box)
+
+    def detect(self, rgb):
+        return [self.detection]
+
+
+def test_the_arm_in_view_is_not_taken_for_a_part(calibration):
+    """With the forearm over the pick region, a box around it localises half a metre above the table:
+    it is ignored as higher than any pile of parts, not planned as a pick."""
+    import mujoco
+
+    from twin.cell.episode import EpisodeRecord
+    from twin.control.sim_backend import SimController
+
+    sim = SimCell.build([])
+    q = ArmIK().solve(top_down_pose(np.array([0.45, 0.1, 0.45])), READY_QPOS).q
+    sim.data.qpos[sim.arm_qpos_adr] = q
+    mujoco.mj_forward(sim.model, sim.data)
+    with SimCamera(sim) as cam, SimController(sim=sim) as ctrl:
+        arm = np.isin(cam.render_geom_ids(), np.flatnonzero(sim.model.geom_bodyid > sim.model.body("table").id))
+        assert arm.sum() > 2000  # the arm is in view
+        cell = SortingCell(ctrl, cam, BoxOver(arm), load_perception(calibration, cam, 0.0), sim_layout())
+        rec = EpisodeRecord()
+        _, views = cell._perceive(rec)
+    assert views == []
+    assert rec.ignored == {"higher than any pile of parts (the arm in view?)": 1}
+
+
 def test_a_cabinet_that_drops_out_stops_the_episode(detector, calibration):
     from twin.control.emulator import Fault, FaultKind
     from twin.errors import SerialLinkError

@@ -24,9 +24,11 @@ One pick:
 4. Lift and carry over the bin of its class (one motion); check the part is still held; take a frame
    there (the arm is out of view) to check the detected part is the one that left the table, and if
    not re-route the held part or set it aside.
-5. Straight down into the bin, release, straight up; the next frame is taken there.
+5. Straight down into the bin, release, straight up; the next frame is taken there. Detections whose
+   top is higher above the table than any pile of parts (the arm in view) are ignored.
 
-The episode ends when no detection is left on the table, when only parts the cell cannot sort are left
+The episode ends when no detection is left on the table (seen again from the observe pose, where no part
+of the arm can hide a corner of the table), when only parts the cell cannot sort are left
 (unreachable, no free grasp, unsure class, too many failed attempts), after ``max_failures`` failed
 picks in a row, after ``max_picks``, or when ``stop()`` is called (from another thread or a signal
 handler). On an error of the controller or camera the arm is stopped and the error is re-raised after
@@ -58,10 +60,11 @@ from twin.sim.grasp_trial import READY_QPOS
 
 #: Pick thresholds above the floor for the classes the shipped detector confuses, measured by
 #: benchmarks/bench_class_confidence.py on 300 development tables (seeds 200..499, one frame each,
-#: detections matched to the true parts at IoU 0.5): predicted tee valves that are valves 3.7 % at
-#: score >= 0.7, 1.4 % at >= 0.8 (0 of 54 isolated ones); flange couplings that are elbows 0.3 % at
-#: >= 0.7, none at >= 0.75; valves 0.5 % at >= 0.7. Elbows, screwdrivers, six-port valves: none at >= 0.6.
-CLASS_PICK_CONFIDENCE = {"tee_valve": 0.8, "flange_coupling": 0.75, "valve": 0.7}
+#: detections matched to the true parts at IoU 0.5); each is the lowest score at which at most 0.5 % of
+#: that class's detections are another part: predicted tee valves 4 of 389 wrong at >= 0.6, none of 348
+#: at >= 0.7; flange couplings (elbows) 2 of 398 at >= 0.7, 1 of 388 at >= 0.75; valves 1 of 327 at
+#: >= 0.7. Screwdrivers 1 of 307 at >= 0.6; elbows and six-port valves: none at >= 0.6.
+CLASS_PICK_CONFIDENCE = {"tee_valve": 0.7, "flange_coupling": 0.75, "valve": 0.7}
 #: Height [m] the empty gripper rises straight up after releasing a part, before it moves on.
 RETREAT_HEIGHT = 0.06
 #: Time [s] past its planned end after which a motion that may meet resistance counts as blocked (short:
@@ -81,6 +84,9 @@ NEIGHBOUR_RADIUS = 0.1
 #: TCP height [m] of the point above a bin that the arm carries a part to, before it goes straight down:
 #: high enough that a hanging part clears the walls and the piles of the bins it passes.
 TRANSFER_HEIGHT = 0.20
+#: Height [m] above the table beyond which a detection's top cannot be a part on the table or on a pile
+#: of parts (the tallest part lying down is under 0.1 m): it is the arm, or something else in view.
+MAX_PILE_HEIGHT = 0.25
 #: Outcomes of one pick attempt.
 PLACED, SET_ASIDE, MISSED, DROPPED = "placed", "set_aside", "missed", "dropped"
 
@@ -326,6 +332,7 @@ class SortingCell:
         failed = SpotCounter(cfg.same_spot)  # failed picks per spot
         set_aside = SpotCounter(cfg.same_spot)  # set-asides of unsure parts per spot they were put down
         failures = 0
+        looked_again = False  # whether the last frame was the second look from the observe pose
         try:
             self.controller.open_gripper()
             self._move_to_observe()
@@ -340,6 +347,13 @@ class SortingCell:
                 self._last_frame, views = self._perceive(rec)
                 self._rec, self._views = rec, views
                 chosen, left = self._choose(views, failed, set_aside)
+                if chosen is None and not looked_again and not self._at_observe():
+                    # over a bin row the arm may still hide a corner of the table: look once more from
+                    # the observe pose before ending
+                    self._move_to_observe()
+                    looked_again = True
+                    continue
+                looked_again = False
                 if chosen is None:
                     rec.left = left
                     rec.stop_reason = "table clear" if not left else f"{len(left)} part(s) left that cannot be sorted"
@@ -405,6 +419,8 @@ class SortingCell:
         for v in self.perception.localise(seen, known):
             if v.height_map is None:
                 _bump(rec.ignored, "no part under the box (no depth above the table)")
+            elif v.position[2] - self.layout.table_height > MAX_PILE_HEIGHT:
+                _bump(rec.ignored, "higher than any pile of parts (the arm in view?)")
             elif not self.layout.in_pick_region(v.position):
                 _bump(rec.ignored, "outside the pick region")
             else:
@@ -715,6 +731,11 @@ class SortingCell:
         return plan_joint_move(
             q_from, self._q_observe, lim.qd_max, lim.qdd_max, speed=self.config.speed, dt=lim.command_period
         )
+
+    def _at_observe(self) -> bool:
+        """Whether the arm is at the observe pose (within FREE_TOLERANCE per joint)."""
+        q = self.controller.read_joints()
+        return bool(np.max(np.abs(q - self._observe_move(q).end)) < FREE_TOLERANCE)
 
     def _move_to_observe(self) -> None:
         q = self.controller.read_joints()
