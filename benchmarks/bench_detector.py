@@ -1,18 +1,21 @@
 """The paper's detector ablation and the CPU inference paths, measured on this machine.
 
-Part ``ablation``: baseline YOLOv5s, +CBAM, +EIoU, +CBAM+EIoU (YOLOv5s-I) trained with the same recipe, seed and
-data on a budget set by flags (2 CPU cores cannot train the paper's 300 epochs at 640), then evaluated on the
-test split: P, R, mAP@0.5, mAP@0.5:0.95, COCO small-object AP, params, GFLOPs (640), eager FPS (640, batch 1,
-with pre/post-processing) and training time.
+Part ``ablation``: baseline YOLOv5s, +CBAM, +EIoU, +CBAM+EIoU (YOLOv5s-I) trained with the same recipe (that of
+``twin train --preset cpu``, which made the shipped model), seed and data on a budget set by flags (2 CPU cores
+cannot train the paper's 300 epochs at 640), then evaluated on the test split: P, R, mAP@0.5, mAP@0.5:0.95 with
+its bootstrap spread over the test images, COCO small-object AP, params, GFLOPs (640), eager FPS (640, batch 1,
+with pre/post-processing, timed round-robin after all training) and training time. A difference to the baseline
+within twice the combined bootstrap standard deviation is called noise.
 
 Part ``fps``: one checkpoint (default the shipped YOLOv5s-I) on the 640x480 test images, batch 1 including
-pre- and post-processing: eager fp32, BN-fused + channels-last, ONNX Runtime, BN-fused + bf16 autocast, at 640
-and at the checkpoint's own size; the paths are timed round-robin (a shared machine's load hits all alike),
-medians and ratios to eager within the same run, and each path's mAP on a test subset at the checkpoint's size
-(where its accuracy is meaningful) to show what a faster path loses.
+pre- and post-processing: eager fp32, BN-fused + channels-last, ONNX Runtime fp32, ONNX Runtime int8 (static,
+convs only, calibrated on 64 training images), BN-fused + bf16 autocast, at 640 and at the checkpoint's own size;
+the paths are timed round-robin (a shared machine's load hits all alike), medians and ratios to eager within the
+same run, and each path's mAP on a test subset at the checkpoint's size (where its accuracy is meaningful) to
+show what a faster path loses.
 
 Run: ``python benchmarks/bench_detector.py --data runs/data/data.yaml [--part ablation|fps|both]
-[--train-images 200 --epochs 2 --imgsz 192] [--no-record]``
+[--train-images 500 --epochs 12 --imgsz 256] [--out runs/ablation] [--no-record]``
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -59,72 +64,62 @@ def _fps(detector, images: list, repeats: int) -> float:
 
 
 def _map_of(detector, dataset: DetectionDataset, names) -> float:
-    """mAP@0.5:0.95 of a detector object (conf 0.001, IoU 0.6) via the evaluation code on its raw outputs."""
-
-    class _Wrap:
-        training = False
-
-        def eval(self):
-            return self
-
-        def train(self, mode=True):
-            return self
-
-        def __call__(self, x):
-            return detector.forward(x.numpy())
-
-    return evaluate(_Wrap(), dataset, names, batch_size=1).map
+    """mAP@0.5:0.95 of a detector object (eager or ONNX Runtime) with the validation rules."""
+    return evaluate(detector.raw_output, dataset, names, batch_size=1).map
 
 
 def run_ablation(args) -> dict:
     from twin.detect.infer import Detector
+    from twin.detect.presets import preset
 
     spec = load_data_yaml(args.data)
     test = DetectionDataset(spec, "test", args.imgsz, limit=args.test_images)
-    fps_images = [read_image(p) for p in test.paths[:5]]
-    rows = {}
+    fps_images = [read_image(p) for p in test.paths[:10]]
+    rows, detectors = {}, {}
     root = Path(args.out or tempfile.mkdtemp(prefix="bench_detector_"))
+    recipe = preset("cpu")  # the recipe of the shipped model, on the budget set by the flags
+    recipe.update(
+        imgsz=args.imgsz,
+        epochs=args.epochs,
+        limit_train=args.train_images,
+        limit_val=args.val_images,
+        eval_every=args.epochs,
+        close_mosaic=min(recipe["close_mosaic"], args.epochs // 2),
+        bf16=args.bf16,
+    )
     for name in args.variants:
         out = root / name.replace("+", "plus_")
-        cfg = TrainConfig(
-            data=str(args.data),
-            out=str(out),
-            scale="s",
-            imgsz=args.imgsz,
-            epochs=args.epochs,
-            batch=8,
-            nbs=8,
-            seed=args.seed,
-            limit_train=args.train_images,
-            limit_val=args.val_images,
-            eval_every=args.epochs,
-            warmup_epochs=min(1.0, args.epochs / 2),
-            ema_decay=0.99,
-            ema_tau=50.0,
-            bf16=args.bf16,
-            **VARIANTS[name],
-        )
+        cfg = TrainConfig(data=str(args.data), out=str(out), scale="s", seed=args.seed, **recipe, **VARIANTS[name])
         t0 = time.perf_counter()
         summary = train(cfg, progress=False, log=lambda line: None)
         train_s = time.perf_counter() - t0
         model, _ = load_model(summary["best"] or summary["last"])
-        params = count_parameters(model)
-        flops = gflops(model, 640)
         res = evaluate(model, test, spec.names)
-        det = Detector(model, spec.names, 640)
-        sec = _fps(det, fps_images, args.fps_repeats)
+        spread = res.bootstrap(args.bootstrap, seed=args.seed)
         rows[name] = {
             "precision": round(res.precision, 4),
             "recall": round(res.recall, 4),
             "map50": round(res.map50, 4),
             "map50_95": round(res.map, 4),
+            "map50_std": round(spread["map50_std"], 4),
+            "map50_95_std": round(spread["map50_95_std"], 4),
             "ap_small": round(res.coco["ap_small"], 4),
-            "params": params,
-            "gflops_640": round(flops, 2),
-            "fps_640": round(1 / sec, 2),
+            "params": count_parameters(model),
+            "gflops_640": round(gflops(model, 640), 2),
             "train_s": round(train_s, 1),
         }
+        detectors[name] = Detector(model, spec.names, 640)
         print(json.dumps({name: rows[name]}), flush=True)
+    # timed after all training, round-robin, so every variant sees the same load
+    for name, sec in _interleaved_seconds(detectors, fps_images, args.fps_repeats).items():
+        rows[name]["fps_640"] = round(1 / sec, 2)
+    base = rows.get("baseline")
+    if base:
+        for name, row in rows.items():
+            diff = row["map50_95"] - base["map50_95"]
+            noise = 2 * np.hypot(row["map50_95_std"], base["map50_95_std"])
+            row["map50_95_vs_baseline"] = round(diff, 4)
+            row["vs_baseline"] = "baseline" if name == "baseline" else ("noise" if abs(diff) <= noise else "real")
     return {
         "budget": {
             "train_images": args.train_images,
@@ -133,6 +128,8 @@ def run_ablation(args) -> dict:
             "seed": args.seed,
             "test_images": len(test),
             "bf16": args.bf16,
+            "recipe": "twin train --preset cpu with the budget above",
+            "noise_rule": "a difference to the baseline within 2 x the combined bootstrap std is called noise",
         },
         "variants": rows,
     }
@@ -153,7 +150,7 @@ def _interleaved_seconds(detectors: dict, images: list, repeats: int) -> dict[st
 
 
 def run_fps(args) -> dict:
-    from twin.detect.export import OnnxDetector, export_onnx
+    from twin.detect.export import OnnxDetector, export_onnx, quantize_onnx
     from twin.detect.infer import Detector
 
     spec = load_data_yaml(args.data)
@@ -164,12 +161,16 @@ def run_fps(args) -> dict:
     images = [read_image(p) for p in test.paths[:10]]
     onnx_path = Path(tempfile.mkdtemp(prefix="bench_onnx_")) / "model.onnx"
     export_onnx(weights, onnx_path, imgsz=640)
+    int8_path = onnx_path.with_name("model_int8.onnx")
+    train_images = spec.images("train")
+    quantize_onnx(onnx_path, int8_path, train_images[:: max(len(train_images) // 64, 1)][:64], imgsz=native)
 
     def make(size: int) -> dict:
         return {
             "eager_fp32": Detector(load_model(weights)[0], model_cfg.names, size, fuse=False),
             "fused_channels_last": Detector(load_model(weights)[0], model_cfg.names, size, channels_last=True),
             "onnxruntime": OnnxDetector(onnx_path, imgsz=size),
+            "onnxruntime_int8": OnnxDetector(int8_path, imgsz=size),
             "fused_bf16": Detector(load_model(weights)[0], model_cfg.names, size, bf16=True),
         }
 
@@ -203,11 +204,12 @@ def main() -> None:
     p.add_argument("--data", type=Path, required=True, help="data.yaml made by twin dataset")
     p.add_argument("--part", choices=("ablation", "fps", "both"), default="both")
     p.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
-    p.add_argument("--train-images", type=int, default=200, help="training budget: images per epoch")
-    p.add_argument("--epochs", type=int, default=2, help="training budget: epochs")
-    p.add_argument("--imgsz", type=int, default=192, help="training / evaluation size for the ablation [px]")
-    p.add_argument("--val-images", type=int, default=40)
-    p.add_argument("--test-images", type=int, default=100)
+    p.add_argument("--train-images", type=int, default=500, help="training budget: images per epoch")
+    p.add_argument("--epochs", type=int, default=12, help="training budget: epochs")
+    p.add_argument("--imgsz", type=int, default=256, help="training / evaluation size for the ablation [px]")
+    p.add_argument("--val-images", type=int, default=100)
+    p.add_argument("--test-images", type=int, default=300)
+    p.add_argument("--bootstrap", type=int, default=200, help="resamplings of the test images for the mAP spread")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True, help="bf16 autocast training")
     p.add_argument("--out", type=Path, help="keep the ablation runs here (default: a temporary folder)")
@@ -224,7 +226,8 @@ def main() -> None:
         res["torch_threads"] = threads
         b = res["budget"]
         cells = "; ".join(
-            f"{k}: mAP50 {v['map50']:.3f}, mAP50-95 {v['map50_95']:.3f}, P {v['precision']:.3f}, "
+            f"{k}: mAP50 {v['map50']:.3f}, mAP50-95 {v['map50_95']:.3f} +- {v['map50_95_std']:.3f} "
+            f"({v.get('vs_baseline', '-')}), P {v['precision']:.3f}, R {v['recall']:.3f}, "
             f"APs {v['ap_small']:.3f}, {v['params']} params, {v['gflops_640']} GFLOPs, "
             f"{v['fps_640']} FPS, train {v['train_s']:.0f} s"
             for k, v in res["variants"].items()

@@ -223,7 +223,8 @@ def test_same_loop_through_the_serial_backend(detector, calibration):
 
 class BumpFirstPart(EpisodeObserver):
     """A disturbance, not a decision: just before the first grasp closes on its part, that part is
-    pushed 8 cm aside (as if knocked), so the fingers close on nothing."""
+    pushed 8 cm aside (as if knocked), so the fingers close on nothing. It moves across the fingers'
+    closing axis, the way that is clear of them, towards the middle of the table."""
 
     def __init__(self, sim_ref):
         self.sim_ref = sim_ref
@@ -232,10 +233,13 @@ class BumpFirstPart(EpisodeObserver):
     def on_motion(self, name, controller):
         if name == "descend" and not self.done:
             sim = self.sim_ref["sim"]
-            tcp = sim.tcp_pose()[:2, 3]
+            T_tcp = sim.tcp_pose()
+            tcp = T_tcp[:2, 3]
             i = int(np.argmin([np.linalg.norm(T[:2, 3] - tcp) for T in sim.part_poses()]))
             T = sim.part_pose(i)
-            T[0, 3] += 0.08 if T[0, 3] < 0.55 else -0.08
+            across = T_tcp[:2, 0] / np.linalg.norm(T_tcp[:2, 0])
+            middle = np.array([0.52, 0.0]) - T[:2, 3]
+            T[:2, 3] += 0.08 * (across if across @ middle >= 0 else -across)
             sim.set_part_pose(i, T)
             self.done = True
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from twin.detect.metrics import ConfusionMatrix, ap_per_class, coco_eval, match_detections
+from twin.detect.metrics import ConfusionMatrix, ap_per_class, bootstrap_map, coco_eval, match_detections
 
 NAMES = ("a", "b", "c")
 
@@ -95,3 +95,16 @@ def test_confusion_matrix_counts() -> None:
     assert cm.matrix[3, 2] == 1  # class 2 missed (background row)
     assert cm.matrix[1, 3] == 1  # false positive of class 1
     assert cm.matrix.sum() == 4
+
+
+def test_bootstrap_spread_is_zero_for_alike_images_and_grows_with_disagreement():
+    hit = (np.ones((1, 10), bool), np.array([0.9]), np.array([0.0]), np.array([0.0]))  # found its part
+    miss = (np.zeros((1, 10), bool), np.array([0.8]), np.array([0.0]), np.array([0.0]))  # a wrong box, part missed
+    alike = bootstrap_map([hit] * 20, resamples=50)
+    assert alike["map50_std"] == 0.0 and alike["map50_95_std"] == 0.0
+    mixed = bootstrap_map([hit] * 10 + [miss] * 10, resamples=200)
+    assert 0.05 < mixed["map50_95_std"] < 0.5 and mixed["map50_std"] == pytest.approx(mixed["map50_95_std"])
+    more = bootstrap_map([hit] * 40 + [miss] * 40, resamples=200)
+    assert more["map50_95_std"] < mixed["map50_95_std"]  # a larger test set moves less
+    with pytest.raises(ValueError):
+        bootstrap_map([])

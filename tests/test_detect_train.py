@@ -156,6 +156,40 @@ def test_eager_and_onnx_agree(overfit: dict, shapes: Path, tmp_path: Path) -> No
         np.testing.assert_allclose([d.score for d in a], [d.score for d in b], atol=1e-4)
 
 
+def test_int8_onnx_keeps_the_detections(overfit: dict, shapes: Path, tmp_path: Path) -> None:
+    """Static int8 quantization of the convs (head and decoding in float): same names, a quantized graph,
+    and on the training images the same parts found, in nearly the same boxes, at nearly the same mAP."""
+    import onnx
+
+    from twin.detect.export import HEAD_PREFIX, quantize_onnx
+
+    images = sorted((shapes.parent / "images" / "train").glob("*.png"))
+    fp32 = OnnxDetector(export_onnx(overfit["best"], tmp_path / "tiny.onnx"), conf_threshold=0.1)
+    int8 = OnnxDetector(quantize_onnx(tmp_path / "tiny.onnx", tmp_path / "tiny_int8.onnx", images), conf_threshold=0.1)
+    assert int8.quantized and not fp32.quantized and int8.names == fp32.names and int8.label.endswith(" int8")
+    graph = onnx.load(str(tmp_path / "tiny_int8.onnx")).graph
+    dequantized = {n.output[0] for n in graph.node if n.op_type == "DequantizeLinear"}
+    convs = [n for n in graph.node if n.op_type == "Conv"]
+    head = [n for n in convs if n.name.startswith(HEAD_PREFIX)]
+    assert len(head) == 3 and not any(n.input[1] in dequantized for n in head)  # float head weights
+    body = [n for n in convs if not n.name.startswith(HEAD_PREFIX)]
+    assert all(n.input[1] in dequantized for n in body)  # every other conv has int8 weights
+    found = 0
+    for p in images:
+        a, b = fp32.detect(p), int8.detect(p)
+        for d in a:  # every float detection >= 0.25 (the default threshold) has an int8 twin of its class
+            if d.score < 0.25:
+                continue
+            twins = [e for e in b if e.class_id == d.class_id and np.abs(np.subtract(e.box, d.box)).max() < 4.0]
+            assert twins, f"{p.name}: int8 lost {d}"
+            found += 1
+    assert found >= len(images)
+    dataset = DetectionDataset(load_data_yaml(shapes), "train", 128)
+    m32 = evaluate(fp32.raw_output, dataset, fp32.names).map50
+    m8 = evaluate(int8.raw_output, dataset, int8.names).map50
+    assert m32 > 0.9 and m8 > m32 - 0.05
+
+
 def test_cli_detect_eval_export(overfit: dict, shapes: Path, tmp_path: Path, capsys) -> None:
     image = sorted((shapes.parent / "images" / "train").glob("*.png"))[0]
     summary = tmp_path / "detect.json"
@@ -200,6 +234,16 @@ def test_cli_detect_eval_export(overfit: dict, shapes: Path, tmp_path: Path, cap
     assert {"image_id", "category_id", "bbox", "score"} <= set(json.loads(preds.read_text())[0])
     rc = main(["export", "--weights", overfit["best"], "--out", str(tmp_path / "m.onnx")])
     assert rc == 0 and (tmp_path / "m.onnx").stat().st_size > 0
+    int8 = tmp_path / "m8.onnx"
+    assert main(["export", "--weights", overfit["best"], "--out", str(int8), "--int8"]) != 0
+    assert "--int8 needs --calib-data" in capsys.readouterr().err and not int8.exists()
+    rc = main(["export", "--weights", overfit["best"], "--out", str(int8), "--int8", "--calib-data", str(shapes)])
+    assert rc == 0 and int8.stat().st_size < (tmp_path / "m.onnx").stat().st_size
+    rc = main(
+        ["eval", "--data", str(shapes), "--onnx", str(int8), "--split", "val", "--json", str(tmp_path / "e8.json")]
+    )
+    ev8 = json.loads((tmp_path / "e8.json").read_text())
+    assert rc == 0 and ev8["model"].endswith(" int8") and ev8["map50"] > ev["map50"] - 0.05
     capsys.readouterr()
 
 

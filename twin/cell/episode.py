@@ -87,6 +87,10 @@ TRANSFER_HEIGHT = 0.20
 #: Height [m] above the table beyond which a detection's top cannot be a part on the table or on a pile
 #: of parts (the tallest part lying down is under 0.1 m): it is the arm, or something else in view.
 MAX_PILE_HEIGHT = 0.25
+#: Shoulder-lift range [rad] of the cell's IK: the upper arm at or above the horizontal (elbow up over the
+#: table). Outside it the solver can find poses with the arm folded back over the shoulder, which a joint
+#: move reaches only by sweeping the arm through the bins.
+SHOULDER_LIFT_RANGE = (-np.pi, 0.0)
 #: Outcomes of one pick attempt.
 PLACED, SET_ASIDE, MISSED, DROPPED = "placed", "set_aside", "missed", "dropped"
 
@@ -285,7 +289,7 @@ class SortingCell:
         layout: Pick region and bins.
         config: Loop settings.
         observers: Receivers of frames, plans and outcomes.
-        ik: A reusable IK solver.
+        ik: A reusable IK solver (default: the arm with the shoulder lift kept in SHOULDER_LIFT_RANGE).
     """
 
     def __init__(
@@ -307,7 +311,13 @@ class SortingCell:
         self.layout = layout
         self.config = config or CellConfig()
         self.observers = list(observers)
-        self.ik = ik or ArmIK()
+        if ik is None:
+            lo, hi = SHOULDER_LIFT_RANGE
+            ik = ArmIK(
+                q_min=[-np.inf, lo, -np.inf, -np.inf, -np.inf, -np.inf],
+                q_max=[np.inf, hi, np.inf, np.inf, np.inf, np.inf],
+            )
+        self.ik = ik
         self.planner = GraspPlanner()
         self._stop = threading.Event()
         self._q_observe: np.ndarray | None = None
@@ -727,10 +737,11 @@ class SortingCell:
         if self._q_observe is None:
             T = top_down_pose(self.layout.observe_position)
             self._q_observe = solve_or_raise(self.ik, T, READY_QPOS, "observe").q
+        # the same pose with each joint a whole turn nearer to where it is: without this a pan angle a
+        # turn away swings the arm round the far side of the cell, through the other row of bins
+        target = self.ik.nearest_equivalent(self._q_observe, q_from)
         lim = self.controller.limits
-        return plan_joint_move(
-            q_from, self._q_observe, lim.qd_max, lim.qdd_max, speed=self.config.speed, dt=lim.command_period
-        )
+        return plan_joint_move(q_from, target, lim.qd_max, lim.qdd_max, speed=self.config.speed, dt=lim.command_period)
 
     def _at_observe(self) -> bool:
         """Whether the arm is at the observe pose (within FREE_TOLERANCE per joint)."""

@@ -214,7 +214,7 @@ class ArmIK:
             for fallback in self._fallbacks(T, seed):
                 q_f, *rest = self._solve_from(T, fallback, free_yaw)
                 iterations += rest[2]
-                candidates.append((self._nearest_equivalent(q_f, seed), *rest))
+                candidates.append((self.nearest_equivalent(q_f, seed), *rest))
             converged = [c for c in candidates if c[4]]
             if converged:
                 best = min(converged, key=lambda c: float(np.abs(c[0] - seed).max()))
@@ -294,7 +294,7 @@ class ArmIK:
             if ok or np.abs(vel).max() * self.dt < 1e-9:  # converged or stalled
                 break
         q = np.clip(self.configuration.q[self._arm_qpos].copy(), self.q_min, self.q_max)
-        return self._nearest_equivalent(q, seed), pos_err, rot_err, iterations, ok
+        return self.nearest_equivalent(q, seed), pos_err, rot_err, iterations, ok
 
     def _backtrack_clear(self, q_before: np.ndarray, vel: np.ndarray) -> bool:
         """Shorten the step just taken until the tool keeps the margin; False (and back at q_before) if none does.
@@ -323,7 +323,7 @@ class ArmIK:
             best = min(best, mujoco.mj_geomDistance(m, d, int(g1[i]), int(g2[i]), cap, self._fromto))
         return float(best)
 
-    def _nearest_equivalent(self, q: np.ndarray, ref: np.ndarray) -> np.ndarray:
+    def nearest_equivalent(self, q: np.ndarray, ref: np.ndarray) -> np.ndarray:
         """Shift each joint by whole turns to the angle nearest ``ref`` that stays inside the limits."""
         out = q.copy()
         for j in range(6):

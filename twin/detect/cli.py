@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import tempfile
 import time
 from pathlib import Path
 
@@ -77,6 +78,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", type=Path, required=True, help="data.yaml")
     p.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help=_weights_help())
+    p.add_argument("--onnx", type=Path, help="evaluate this ONNX model (twin export, fp32 or --int8) instead")
     p.add_argument("--split", default="test", choices=("train", "val", "test"), help="split (default test)")
     p.add_argument("--imgsz", type=_positive, help="letterbox size in px (default: the checkpoint's)")
     p.add_argument("--batch", type=_positive, default=8, help="batch size for the metrics pass (default 8)")
@@ -108,11 +110,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         "export",
         help="export a detector checkpoint to ONNX",
         description="Export to ONNX (BN fused, "
-        "dynamic batch/height/width, class names in the metadata) for ONNX Runtime.",
+        "dynamic batch/height/width, class names in the metadata) for ONNX Runtime; with --int8, also "
+        "quantize the convs to int8 (static, calibrated on training images) for the fastest CPU path.",
     )
     p.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help=_weights_help())
     p.add_argument("--out", type=Path, required=True, help="ONNX file to write")
     p.add_argument("--imgsz", type=_positive, help="trace size in px (default: the checkpoint's)")
+    p.add_argument("--int8", action="store_true", help="write an int8-quantized model (needs --calib-data)")
+    p.add_argument("--calib-data", type=Path, metavar="DATA_YAML", help="data.yaml whose train images calibrate int8")
+    p.add_argument(
+        "--calib-images", type=_positive, default=64, help="calibration images, spread over the split (default 64)"
+    )
     p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
     p.set_defaults(func=cmd_export)
 
@@ -151,36 +159,45 @@ def cmd_train(args: argparse.Namespace) -> dict:
 
 
 def cmd_eval(args: argparse.Namespace) -> dict:
-    from twin.detect.checkpoint import load_model
     from twin.detect.data import DetectionDataset, load_data_yaml
     from twin.detect.evaluate import evaluate
-    from twin.detect.infer import Detector
-    from twin.detect.train import resolve_device
     from twin.fileio import write_json_atomic
 
-    device = resolve_device(args.device)
     spec = load_data_yaml(args.data)
-    model, _ = load_model(args.weights)
-    names = model.config.names
+    if args.onnx:
+        from twin.detect.export import OnnxDetector
+
+        det = OnnxDetector(args.onnx, imgsz=args.imgsz)
+        names, imgsz, source, label = det.names, det.imgsz, str(args.onnx), det.label
+        forward, device = det.raw_output, "cpu"
+    else:
+        from twin.detect.checkpoint import load_model
+        from twin.detect.infer import Detector
+        from twin.detect.train import resolve_device
+
+        device = resolve_device(args.device)
+        model, _ = load_model(args.weights)
+        names, imgsz, source = model.config.names, args.imgsz or model.config.imgsz, str(args.weights)
+        label = model.config.label
+        model.fuse()
+        forward = model.to(device)
+        det = Detector(model, names, imgsz, device=args.device, fuse=False)
     if len(names) != len(spec.names):
         raise CheckpointError(
-            f"{args.weights} detects {len(names)} classes {list(names)} but {args.data} has {len(spec.names)} "
+            f"{source} detects {len(names)} classes {list(names)} but {args.data} has {len(spec.names)} "
             f"{list(spec.names)}; use weights trained on this class list"
         )
-    imgsz = args.imgsz or model.config.imgsz
     dataset = DetectionDataset(spec, args.split, imgsz, augment=False, limit=args.limit)
-    model.fuse()
-    result = evaluate(model.to(device), dataset, names, batch_size=args.batch, device=device)
+    result = evaluate(forward, dataset, names, batch_size=args.batch, device=device)
     summary = {
         "command": "eval",
-        "weights": str(args.weights),
-        "model": model.config.label,
+        ("onnx" if args.onnx else "weights"): source,
+        "model": label,
         "split": args.split,
         "imgsz": imgsz,
         **result.summary(),
     }
     if args.fps_images:
-        det = Detector(model, names, imgsz, device=args.device, fuse=False)
         paths = dataset.paths[: args.fps_images]
         det.detect(paths[0])  # warm-up
         times = []
@@ -237,7 +254,27 @@ def cmd_detect(args: argparse.Namespace) -> dict:
 
 
 def cmd_export(args: argparse.Namespace) -> dict:
-    from twin.detect.export import export_onnx
+    from twin.detect.data import load_data_yaml
+    from twin.detect.export import export_onnx, quantize_onnx
 
-    path = export_onnx(args.weights, args.out, imgsz=args.imgsz)
-    return {"command": "export", "weights": str(args.weights), "onnx": str(path), "bytes": path.stat().st_size}
+    if not args.int8:
+        path = export_onnx(args.weights, args.out, imgsz=args.imgsz)
+        return {"command": "export", "weights": str(args.weights), "onnx": str(path), "bytes": path.stat().st_size}
+    if args.calib_data is None:
+        raise ConfigError("--int8 needs --calib-data DATA_YAML (its train images calibrate the activation ranges)")
+    images = load_data_yaml(args.calib_data).images("train")
+    if not images:
+        raise ConfigError(f"the train split of {args.calib_data} has no images to calibrate int8 with")
+    step = max(len(images) // args.calib_images, 1)
+    calib = images[::step][: args.calib_images]
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32 = export_onnx(args.weights, Path(tmp) / "fp32.onnx", imgsz=args.imgsz)
+        path = quantize_onnx(fp32, args.out, calib)
+    return {
+        "command": "export",
+        "weights": str(args.weights),
+        "onnx": str(path),
+        "bytes": path.stat().st_size,
+        "int8": True,
+        "calibration_images": len(calib),
+    }

@@ -5,14 +5,15 @@ from __future__ import annotations
 
 import contextlib
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
 from twin.detect.boxes import non_max_suppression
 from twin.detect.data import DetectionDataset, collate
-from twin.detect.metrics import ConfusionMatrix, ap_per_class, coco_eval, match_detections
+from twin.detect.metrics import ConfusionMatrix, ap_per_class, bootstrap_map, coco_eval, match_detections
 
 
 @dataclass
@@ -32,6 +33,12 @@ class EvalResult:
     confusion: np.ndarray
     pr_curve: tuple[np.ndarray, np.ndarray]
     predictions: list[dict]
+    #: Per image: (tp ``(n, 10)``, scores ``(n,)``, predicted classes ``(n,)``, label classes ``(m,)``).
+    per_image: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
+
+    def bootstrap(self, resamples: int = 200, seed: int = 0) -> dict[str, float]:
+        """Spread of the mAPs over the test images (see :func:`twin.detect.metrics.bootstrap_map`)."""
+        return bootstrap_map(self.per_image, resamples, seed)
 
     @property
     def fitness(self) -> float:
@@ -67,7 +74,7 @@ def _labels_pixels(labels: np.ndarray, w: int, h: int) -> np.ndarray:
 
 @torch.no_grad()
 def evaluate(
-    model: torch.nn.Module,
+    model: torch.nn.Module | Callable[[torch.Tensor], torch.Tensor],
     dataset: DetectionDataset,
     names: tuple[str, ...],
     batch_size: int = 8,
@@ -80,7 +87,9 @@ def evaluate(
     """Run ``model`` over ``dataset`` (letterboxed, no augmentation) and score it in original pixels.
 
     Args:
-        model: A :class:`YOLOv5` (put in eval mode here, restored after).
+        model: A :class:`YOLOv5` (put in eval mode here, restored after), or any function from a
+            ``(B, 3, S, S)`` float batch in [0, 1] to raw ``(B, N, 5 + nc)`` predictions, such as
+            :meth:`twin.detect.infer.BaseDetector.raw_output` of an ONNX Runtime detector.
         dataset: The split (``augment=False``).
         names: Class names.
         batch_size: Images per forward pass.
@@ -88,8 +97,10 @@ def evaluate(
         bf16: CPU/GPU autocast to bfloat16.
         device: Where the model lives.
     """
-    was_training = model.training
-    model.eval()
+    module = model if isinstance(model, torch.nn.Module) else None
+    was_training = module is not None and module.training
+    if module is not None:
+        module.eval()
     index = {str(p): i for i, p in enumerate(dataset.paths)}
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate)
     stats_tp, stats_conf, stats_cls, target_cls = [], [], [], []
@@ -145,7 +156,8 @@ def evaluate(
                         "score": round(float(d[4]), 5),
                     }
                 )
-    model.train(was_training)
+    if module is not None:
+        module.train(was_training)
     tp = np.concatenate(stats_tp, 0)
     metrics = ap_per_class(tp, np.concatenate(stats_conf), np.concatenate(stats_cls), np.concatenate(target_cls))
     coco = coco_eval(images, annotations, predictions, names)
@@ -172,4 +184,5 @@ def evaluate(
         confusion=confusion.matrix,
         pr_curve=metrics.pr_curve,
         predictions=predictions,
+        per_image=list(zip(stats_tp, stats_conf, stats_cls, target_cls, strict=True)),
     )

@@ -1,20 +1,26 @@
-"""ONNX export of a detector checkpoint and the ONNX Runtime detector with the same API as the eager one."""
+"""ONNX export of a detector checkpoint, int8 quantization of the export, and the ONNX Runtime detector with
+the same API as the eager one."""
 
 from __future__ import annotations
 
 import io
+import os
+import tempfile
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from twin.detect.checkpoint import load_model
-from twin.detect.infer import BaseDetector
+from twin.detect.infer import BaseDetector, as_rgb_image
 from twin.errors import CheckpointError, ConfigError
 from twin.fileio import write_bytes_atomic
 
 OPSET = 17
+#: Name prefix of the Detect head's 1x1 convs in the exported graph: kept in float (see quantize_onnx).
+HEAD_PREFIX = "/detect/"
 
 
 def export_onnx(checkpoint: str | Path, out: str | Path, imgsz: int | None = None, dynamic: bool = True) -> Path:
@@ -58,6 +64,80 @@ def export_onnx(checkpoint: str | Path, out: str | Path, imgsz: int | None = Non
     return out
 
 
+def quantize_onnx(
+    src: str | Path, out: str | Path, calibration_images: Sequence[str | Path | np.ndarray], imgsz: int | None = None
+) -> Path:
+    """Static int8 quantization (ONNX Runtime, QDQ) of an exported detector for fast CPU inference.
+
+    Conv weights are int8 per output channel and activations uint8 with ranges from the calibration
+    images (min/max), the fast path of CPUs with AVX-512 VNNI. The Detect head's three output convs,
+    the box decoding and the CBAM gating stay in float: quantizing the decoded output (pixel boxes
+    next to probabilities in one tensor) loses most of the mAP (measured on this project's test split:
+    0.63 -> 0.25), the convs-only model keeps it (benchmarks/RESULTS.md, bench_detector fps).
+
+    Args:
+        src: ONNX file written by :func:`export_onnx`.
+        out: ``.onnx`` file to write (class names and image size are kept in its metadata).
+        calibration_images: RGB uint8 arrays or image files like the ones the model will see (a few dozen
+            training images).
+        imgsz: Letterbox size [px] of the calibration images (default: the exported one).
+
+    Returns:
+        The written path.
+    """
+    import onnx
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    if not calibration_images:
+        raise ConfigError("int8 quantization needs calibration images (a few dozen training images)")
+    reference = OnnxDetector(src, imgsz=imgsz)
+    batches = [reference.preprocess([as_rgb_image(im)])[0] for im in calibration_images]
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.batches = iter(batches)
+
+        def get_next(self):
+            x = next(self.batches, None)
+            return None if x is None else {"images": x}
+
+    model = onnx.load(str(src))
+    head = [n.name for n in model.graph.node if n.op_type == "Conv" and n.name.startswith(HEAD_PREFIX)]
+    out = Path(out)
+    with tempfile.TemporaryDirectory() as tmp:
+        pre, q = os.path.join(tmp, "pre.onnx"), os.path.join(tmp, "int8.onnx")
+        # the graph's symbolic (dynamic) shapes defeat the symbolic pass; ONNX shape inference suffices
+        quant_pre_process(str(src), pre, skip_symbolic_shape=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            quantize_static(
+                pre,
+                q,
+                Reader(),
+                quant_format=QuantFormat.QDQ,
+                per_channel=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                op_types_to_quantize=["Conv"],
+                nodes_to_exclude=head,
+                calibrate_method=CalibrationMethod.MinMax,
+            )
+        proto = onnx.load(q)
+    del proto.metadata_props[:]
+    for entry in model.metadata_props:
+        proto.metadata_props.add().CopyFrom(entry)
+    proto.metadata_props.add().CopyFrom(onnx.StringStringEntryProto(key="quantized", value="int8"))
+    write_bytes_atomic(out, proto.SerializeToString())
+    return out
+
+
 class OnnxDetector(BaseDetector):
     """ONNX Runtime detector (CPU execution provider by default); same ``detect`` API as :class:`Detector`.
 
@@ -94,6 +174,10 @@ class OnnxDetector(BaseDetector):
         if "names" not in meta:
             raise ConfigError(f"{path} has no class names in its metadata; export it with twin.detect.export")
         super().__init__(tuple(meta["names"].split(",")), imgsz or int(meta["imgsz"]), **kwargs)
+        #: Whether the model was quantized to int8 by :func:`quantize_onnx`.
+        self.quantized = meta.get("quantized") == "int8"
+        #: Model label from the export (e.g. "YOLOv5s-CBAM"), with " int8" when quantized.
+        self.label = meta.get("model", "ONNX model") + (" int8" if self.quantized else "")
         shape = self.session.get_inputs()[0].shape
         self.dynamic = not all(isinstance(s, int) for s in shape)
         self.rect = self.rect and self.dynamic

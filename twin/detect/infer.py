@@ -109,6 +109,10 @@ class BaseDetector:
         """Raw decoded predictions ``(B, N, 5 + nc)`` for a preprocessed batch."""
         raise NotImplementedError
 
+    def raw_output(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` for a ``(B, 3, H, W)`` float tensor in [0, 1] (what twin.detect.evaluate feeds)."""
+        return self.forward(np.ascontiguousarray(x.cpu().numpy(), dtype=np.float32))
+
     def postprocess(
         self, raw: torch.Tensor, metas: list[tuple[float, float, float]], shapes: list[tuple[int, int]]
     ) -> list[list[Detection]]:

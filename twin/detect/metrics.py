@@ -245,3 +245,31 @@ def coco_eval(
         "ap_large": float(s[5]),
         "per_class_map": per_class,
     }
+
+
+def bootstrap_map(
+    per_image: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], resamples: int = 200, seed: int = 0
+) -> dict[str, float]:
+    """How much the mAPs of a test set could move with another test set of the same size.
+
+    Args:
+        per_image: Per image (tp ``(n, T)``, scores ``(n,)``, predicted classes ``(n,)``, label classes
+            ``(m,)``), as :class:`twin.detect.evaluate.EvalResult` keeps them.
+        resamples: Resamplings of the images with replacement.
+        seed: Seed of the resampling.
+
+    Returns:
+        The standard deviations of mAP@0.5 and mAP@0.5:0.95 over the resamplings (differences between two
+        models well inside them are noise) and the number of resamplings.
+    """
+    if not per_image:
+        raise ValueError("bootstrap_map needs at least one image")
+    rng = np.random.default_rng(seed)
+    n = len(per_image)
+    m50, m = [], []
+    for _ in range(resamples):
+        pick = [per_image[i] for i in rng.integers(0, n, n)]
+        res = ap_per_class(*(np.concatenate([x[k] for x in pick], 0) for k in range(4)))
+        m50.append(res.map50)
+        m.append(res.map)
+    return {"map50_std": float(np.std(m50)), "map50_95_std": float(np.std(m)), "resamples": resamples}
