@@ -52,7 +52,7 @@ from twin.cell.perception import PartView, Perception
 from twin.control.controller import Controller
 from twin.control.ik import ArmIK, top_down_pose
 from twin.control.motions import plan_pick, solve_or_raise
-from twin.control.trajectory import JointTrajectory, plan_joint_move
+from twin.control.trajectory import JointTrajectory, plan_cartesian_line, plan_joint_move
 from twin.detect.boxes import box_iou_matrix
 from twin.errors import CameraError, MotionError, SafetyLimitError, TwinError, UnreachableError
 from twin.geometry import rotation_about_z
@@ -87,6 +87,9 @@ TRANSFER_HEIGHT = 0.20
 #: Height [m] above the table beyond which a detection's top cannot be a part on the table or on a pile
 #: of parts (the tallest part lying down is under 0.1 m): it is the arm, or something else in view.
 MAX_PILE_HEIGHT = 0.25
+#: Height [m] the underside of a part carried to a bin keeps above every bin's walls (or its estimated
+#: pile): a pile can stand above the walls, and a carry that brushes one knocks parts into the next bin.
+CARRY_CLEARANCE = 0.05
 #: Shoulder-lift range [rad] of the cell's IK: the upper arm at or above the horizontal (elbow up over the
 #: table). Outside it the solver can find poses with the arm folded back over the shoulder, which a joint
 #: move reaches only by sweeping the arm through the bins.
@@ -557,7 +560,38 @@ class SortingCell:
         if pick.set_aside_to is not None:
             self._place(pick, self._set_aside_poses(pick, plan), lead_in=plan.lift)
         else:
-            self._place(pick, self._bin_poses(pick.cls, pick, plan), verify=view, lead_in=plan.lift)
+            self._place(
+                pick, self._bin_poses(pick.cls, pick, plan), verify=view, lead_in=self._lift_over_bins(plan, pick)
+            )
+
+    def _carry_height(self, pick: PickRecord) -> float:
+        """Lowest TCP height [m] at which the held part clears every bin by CARRY_CLEARANCE."""
+        tops = [b.centre[2] + max(b.wall_height, self._bin_fill.get(c, 0.0)) for c, b in self.layout.bins.items()]
+        return max(tops, default=self.layout.table_height) + CARRY_CLEARANCE + min(pick.grasp.height, MAX_HANG)
+
+    def _lift_over_bins(self, plan, pick: PickRecord) -> JointTrajectory:
+        """The lift off the table, straight up to :meth:`_carry_height` when that is above the planned lift
+        point (the carry that follows may pass over other bins); the planned lift where it cannot reach."""
+        top = self._carry_height(pick)
+        if top <= plan.T_above[2, 3]:
+            return plan.lift
+        T_high = plan.T_grasp.copy()
+        T_high[2, 3] = top
+        lim = self.controller.limits
+        try:
+            return plan_cartesian_line(
+                self.ik,
+                plan.T_grasp,
+                T_high,
+                plan.descend.end,
+                lim.qd_max,
+                lim.qdd_max,
+                speed=self.config.speed,
+                tcp_speed=self.config.tcp_speed,
+                dt=lim.command_period,
+            )
+        except UnreachableError:
+            return plan.lift
 
     def _back_off(self, q_clear: np.ndarray) -> None:
         """After a blocked motion: stop, open, and go back slowly to ``q_clear`` (above the part), or
@@ -646,7 +680,8 @@ class SortingCell:
         speed = cfg.holding_speed
         place, why = None, ""
         # high above the bin first (over the other bins' piles), lower where the arm cannot reach that high
-        heights = [max(RETREAT_HEIGHT, TRANSFER_HEIGHT - T_options[0][2, 3]), RETREAT_HEIGHT]
+        top = TRANSFER_HEIGHT if verify is None else max(TRANSFER_HEIGHT, self._carry_height(pick))
+        heights = [max(RETREAT_HEIGHT, top - T_options[0][2, 3]), RETREAT_HEIGHT]
         for clearance in heights if verify is not None else heights[1:]:
             for T in T_options:
                 try:
