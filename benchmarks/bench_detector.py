@@ -5,7 +5,8 @@ Part ``ablation``: baseline YOLOv5s, +CBAM, +EIoU, +CBAM+EIoU (YOLOv5s-I) traine
 cannot train the paper's 300 epochs at 640), then evaluated on the test split: P, R, mAP@0.5, mAP@0.5:0.95 with
 its bootstrap spread over the test images, COCO small-object AP, params, GFLOPs (640), eager FPS (640, batch 1,
 with pre/post-processing, timed round-robin after all training) and training time. A difference to the baseline
-within twice the combined bootstrap standard deviation is called noise.
+within twice the standard deviation of the paired bootstrap difference (same images, same resamplings) is
+called noise. Runs already finished in ``--out`` are scored again, not retrained.
 
 Part ``fps``: one checkpoint (default the shipped YOLOv5s-I) on the 640x480 test images, batch 1 including
 pre- and post-processing: eager fp32, BN-fused + channels-last, ONNX Runtime fp32, ONNX Runtime int8 (static,
@@ -29,8 +30,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
@@ -51,16 +50,19 @@ VARIANTS = {
 }
 
 
-def _fps(detector, images: list, repeats: int) -> float:
-    """Median seconds of ``detector.detect`` per image (batch 1, pre + model + NMS)."""
-    detector.detect(images[0])
-    times = []
-    for k in range(repeats):
-        im = images[k % len(images)]
-        t = time.perf_counter()
-        detector.detect(im)
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
+def _finished_run(out: Path, epochs: int) -> tuple[Path | None, float]:
+    """(best or last weights, training seconds summed from results.csv) of a run in ``out`` that finished
+    ``epochs`` epochs; (None, 0) if there is none."""
+    csv = out / "results.csv"
+    weights = [out / "weights" / n for n in ("best.pt", "last.pt") if (out / "weights" / n).is_file()]
+    if not csv.is_file() or not weights:
+        return None, 0.0
+    rows = [line.split(",") for line in csv.read_text().splitlines()[1:] if line.strip()]
+    if len(rows) < epochs:
+        return None, 0.0
+    header = csv.read_text().splitlines()[0].split(",")
+    col = header.index("epoch_s")
+    return weights[0], float(sum(float(r[col]) for r in rows))
 
 
 def _map_of(detector, dataset: DetectionDataset, names) -> float:
@@ -87,15 +89,20 @@ def run_ablation(args) -> dict:
         close_mosaic=min(recipe["close_mosaic"], args.epochs // 2),
         bf16=args.bf16,
     )
+    results = {}
     for name in args.variants:
         out = root / name.replace("+", "plus_")
-        cfg = TrainConfig(data=str(args.data), out=str(out), scale="s", seed=args.seed, **recipe, **VARIANTS[name])
-        t0 = time.perf_counter()
-        summary = train(cfg, progress=False, log=lambda line: None)
-        train_s = time.perf_counter() - t0
-        model, _ = load_model(summary["best"] or summary["last"])
-        res = evaluate(model, test, spec.names)
-        spread = res.bootstrap(args.bootstrap, seed=args.seed)
+        best, train_s = _finished_run(out, args.epochs)
+        if best is None:  # train it (a finished run in --out is scored again, not retrained)
+            cfg = TrainConfig(data=str(args.data), out=str(out), scale="s", seed=args.seed, **recipe, **VARIANTS[name])
+            summary = train(cfg, progress=False, log=lambda line: None)
+            best = summary["best"] or summary["last"]
+            train_s = _finished_run(out, args.epochs)[1]  # summed epoch times, as for a re-scored run
+        model, _ = load_model(best)
+        res = results[name] = evaluate(model, test, spec.names)
+        # paired with the baseline on the same images and resamplings: the spread of the difference
+        ref = results.get("baseline") if name != "baseline" else None
+        spread = res.bootstrap(args.bootstrap, seed=args.seed, reference=ref)
         rows[name] = {
             "precision": round(res.precision, 4),
             "recall": round(res.recall, 4),
@@ -103,6 +110,7 @@ def run_ablation(args) -> dict:
             "map50_95": round(res.map, 4),
             "map50_std": round(spread["map50_std"], 4),
             "map50_95_std": round(spread["map50_95_std"], 4),
+            "map50_95_diff_std": round(spread["map50_95_diff_std"], 4) if ref is not None else None,
             "ap_small": round(res.coco["ap_small"], 4),
             "params": count_parameters(model),
             "gflops_640": round(gflops(model, 640), 2),
@@ -117,9 +125,11 @@ def run_ablation(args) -> dict:
     if base:
         for name, row in rows.items():
             diff = row["map50_95"] - base["map50_95"]
-            noise = 2 * np.hypot(row["map50_95_std"], base["map50_95_std"])
             row["map50_95_vs_baseline"] = round(diff, 4)
-            row["vs_baseline"] = "baseline" if name == "baseline" else ("noise" if abs(diff) <= noise else "real")
+            if name == "baseline":
+                row["vs_baseline"] = "baseline"
+            else:
+                row["vs_baseline"] = "noise" if abs(diff) <= 2 * row["map50_95_diff_std"] else "real"
     return {
         "budget": {
             "train_images": args.train_images,
@@ -129,7 +139,8 @@ def run_ablation(args) -> dict:
             "test_images": len(test),
             "bf16": args.bf16,
             "recipe": "twin train --preset cpu with the budget above",
-            "noise_rule": "a difference to the baseline within 2 x the combined bootstrap std is called noise",
+            "noise_rule": "a difference to the baseline within 2 x the std of the paired bootstrap difference "
+            "(same test images, same resamplings) is called noise",
         },
         "variants": rows,
     }
@@ -150,7 +161,7 @@ def _interleaved_seconds(detectors: dict, images: list, repeats: int) -> dict[st
 
 
 def run_fps(args) -> dict:
-    from twin.detect.export import OnnxDetector, export_onnx, quantize_onnx
+    from twin.detect.export import OnnxDetector, calibration_subset, export_onnx, quantize_onnx
     from twin.detect.infer import Detector
 
     spec = load_data_yaml(args.data)
@@ -163,7 +174,7 @@ def run_fps(args) -> dict:
     export_onnx(weights, onnx_path, imgsz=640)
     int8_path = onnx_path.with_name("model_int8.onnx")
     train_images = spec.images("train")
-    quantize_onnx(onnx_path, int8_path, train_images[:: max(len(train_images) // 64, 1)][:64], imgsz=native)
+    quantize_onnx(onnx_path, int8_path, calibration_subset(train_images, 64), imgsz=native)
 
     def make(size: int) -> dict:
         return {

@@ -10,7 +10,7 @@ import pytest
 from twin.calib.cli import calibrate_handeye_sim
 from twin.calib.convert import DepthConverter
 from twin.calib.store import save_calibration
-from twin.cell.episode import MISSED, PLACED, CellConfig, EpisodeObserver, SortingCell, SpotCounter
+from twin.cell.episode import MISSED, PLACED, CellConfig, EpisodeObserver, SortingCell, SpotCounter, cell_ik
 from twin.cell.grasp import GRASP_RULES, GraspPlanner, gripper_yaw
 from twin.cell.layout import CellLayout, sim_layout
 from twin.cell.perception import CELL, HeightMap, Perception
@@ -139,7 +139,7 @@ def test_arm_is_out_of_view_where_the_loop_captures():
     the pick region, and CellLayout.camera_clear agrees."""
     layout = sim_layout()
     sim = SimCell.build([])
-    ik = ArmIK()
+    ik = cell_ik()
     x0, x1, y0, y1 = layout.pick_region
     with SimCamera(sim) as cam:
         intr = cam.intrinsics
@@ -166,7 +166,7 @@ def test_arm_is_out_of_view_where_the_loop_captures():
 
 
 def test_every_bin_release_pose_is_reachable():
-    layout, ik = sim_layout(), ArmIK()
+    layout, ik = sim_layout(), cell_ik()
     for b in layout.bins.values():
         for k in range(5):
             p = b.release_position(0.05) + b.release_offset(k, 0.1)

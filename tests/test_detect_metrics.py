@@ -106,5 +106,17 @@ def test_bootstrap_spread_is_zero_for_alike_images_and_grows_with_disagreement()
     assert 0.05 < mixed["map50_95_std"] < 0.5 and mixed["map50_std"] == pytest.approx(mixed["map50_95_std"])
     more = bootstrap_map([hit] * 40 + [miss] * 40, resamples=200)
     assert more["map50_95_std"] < mixed["map50_95_std"]  # a larger test set moves less
+    empty = (np.zeros((0, 10), bool), np.zeros(0), np.zeros(0), np.array([0.0]))  # a part nobody found
+    assert 0 < bootstrap_map([hit] * 10 + [empty] * 10, resamples=50)["map50_95_std"] < 0.5
+    # paired: a model that differs from the reference on one image in twenty moves little against it,
+    # far less than either moves on its own
+    images = [hit] * 10 + [miss] * 10
+    other = images[:-1] + [hit]
+    paired = bootstrap_map(other, resamples=200, reference=images)
+    assert paired["map50_95_diff_std"] < 0.5 * paired["map50_95_std"]
     with pytest.raises(ValueError):
         bootstrap_map([])
+    with pytest.raises(ValueError):
+        bootstrap_map([hit], resamples=1)
+    with pytest.raises(ValueError):
+        bootstrap_map([hit, hit], reference=[hit])

@@ -21,7 +21,9 @@ One pick:
 3. Approach and descend (one motion), close with the grip force, and check the fingers stopped on
    something (opening >= ``min_held_opening``). A miss or a blocked descent opens, backs off and counts
    a failed attempt for that spot.
-4. Lift and carry over the bin of its class (one motion); check the part is still held; take a frame
+4. Lift straight up until the part's underside clears every bin's walls by CARRY_CLEARANCE (a pile can
+   top them; only the ends of the joint-space carry are placed, not its whole path) and carry over the bin
+   of its class (one motion); check the part is still held; take a frame
    there (the arm is out of view) to check the detected part is the one that left the table, and if
    not re-route the held part or set it aside.
 5. Straight down into the bin, release, straight up; the next frame is taken there. Detections whose
@@ -87,8 +89,9 @@ TRANSFER_HEIGHT = 0.20
 #: Height [m] above the table beyond which a detection's top cannot be a part on the table or on a pile
 #: of parts (the tallest part lying down is under 0.1 m): it is the arm, or something else in view.
 MAX_PILE_HEIGHT = 0.25
-#: Height [m] the underside of a part carried to a bin keeps above every bin's walls (or its estimated
-#: pile): a pile can stand above the walls, and a carry that brushes one knocks parts into the next bin.
+#: Height [m] of a carried part's underside above every bin's walls (or its estimated pile) at the top of
+#: the lift and over the bin: a pile can stand above the walls, and a carry that brushes one knocks parts
+#: into the next bin. The joint-space carry between those two points is not checked.
 CARRY_CLEARANCE = 0.05
 #: Shoulder-lift range [rad] of the cell's IK: the upper arm at or above the horizontal (elbow up over the
 #: table). Outside it the solver can find poses with the arm folded back over the shoulder, which a joint
@@ -96,6 +99,13 @@ CARRY_CLEARANCE = 0.05
 SHOULDER_LIFT_RANGE = (-np.pi, 0.0)
 #: Outcomes of one pick attempt.
 PLACED, SET_ASIDE, MISSED, DROPPED = "placed", "set_aside", "missed", "dropped"
+
+
+def cell_ik() -> ArmIK:
+    """The arm's IK as the cell uses it: the shoulder lift kept in SHOULDER_LIFT_RANGE."""
+    lo, hi = SHOULDER_LIFT_RANGE
+    inf = np.inf
+    return ArmIK(q_min=[-inf, lo, -inf, -inf, -inf, -inf], q_max=[inf, hi, inf, inf, inf, inf])
 
 
 @dataclass(frozen=True)
@@ -314,13 +324,7 @@ class SortingCell:
         self.layout = layout
         self.config = config or CellConfig()
         self.observers = list(observers)
-        if ik is None:
-            lo, hi = SHOULDER_LIFT_RANGE
-            ik = ArmIK(
-                q_min=[-np.inf, lo, -np.inf, -np.inf, -np.inf, -np.inf],
-                q_max=[np.inf, hi, np.inf, np.inf, np.inf, np.inf],
-            )
-        self.ik = ik
+        self.ik = ik or cell_ik()
         self.planner = GraspPlanner()
         self._stop = threading.Event()
         self._q_observe: np.ndarray | None = None
@@ -781,7 +785,8 @@ class SortingCell:
     def _at_observe(self) -> bool:
         """Whether the arm is at the observe pose (within FREE_TOLERANCE per joint)."""
         q = self.controller.read_joints()
-        return bool(np.max(np.abs(q - self._observe_move(q).end)) < FREE_TOLERANCE)
+        self._observe_move(q)  # solves the observe pose once
+        return bool(np.max(np.abs(q - self.ik.nearest_equivalent(self._q_observe, q))) < FREE_TOLERANCE)
 
     def _move_to_observe(self) -> None:
         q = self.controller.read_joints()

@@ -33,6 +33,8 @@ from twin.errors import ConfigError, SafetyLimitError
 from twin.geometry import make_transform, rotation_about_z, rotation_angle
 from twin.scene.compose import ARM_JOINTS, GRIPPER_PREFIX, TCP_SITE, compile_cell
 
+#: How far [rad] outside the joint limits a seed may lie (a measured pose a servo overshot) and be clipped.
+SEED_TOLERANCE = 0.01
 #: Tool pointing straight down (TCP z = -z of the base), TCP x along base x at yaw 0.
 R_TOP_DOWN = np.diag([1.0, -1.0, -1.0])
 #: Joint change [rad] of any of the first five joints beyond which a converged solve is compared with
@@ -241,13 +243,14 @@ class ArmIK:
         q = np.asarray(q_seed, dtype=float)
         if q.shape != (6,):
             raise SafetyLimitError("IK seed length", q.size, (6, 6))
-        bad = ~np.isfinite(q) | (q < self.q_min) | (q > self.q_max)
+        # a measured seed a servo's overshoot past a limit (within SEED_TOLERANCE) starts from the limit
+        bad = ~np.isfinite(q) | (q < self.q_min - SEED_TOLERANCE) | (q > self.q_max + SEED_TOLERANCE)
         if bad.any():
             j = int(np.argmax(bad))
             raise SafetyLimitError(
                 f"IK seed joint {j} [rad]", float(q[j]), (float(self.q_min[j]), float(self.q_max[j]))
             )
-        return q
+        return np.clip(q, self.q_min, self.q_max)
 
     def _fk(self, q: np.ndarray) -> np.ndarray:
         self.configuration.update(self._full_q(q))

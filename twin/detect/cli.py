@@ -164,6 +164,8 @@ def cmd_eval(args: argparse.Namespace) -> dict:
     from twin.fileio import write_json_atomic
 
     spec = load_data_yaml(args.data)
+    if args.onnx and args.device != "cpu":
+        raise ConfigError("--onnx runs on ONNX Runtime's CPU provider; leave --device out (or use --weights)")
     if args.onnx:
         from twin.detect.export import OnnxDetector
 
@@ -255,8 +257,10 @@ def cmd_detect(args: argparse.Namespace) -> dict:
 
 def cmd_export(args: argparse.Namespace) -> dict:
     from twin.detect.data import load_data_yaml
-    from twin.detect.export import export_onnx, quantize_onnx
+    from twin.detect.export import calibration_subset, export_onnx, quantize_onnx
 
+    if not args.int8 and args.calib_data is not None:
+        raise ConfigError("--calib-data only calibrates an int8 export; add --int8 or leave it out")
     if not args.int8:
         path = export_onnx(args.weights, args.out, imgsz=args.imgsz)
         return {"command": "export", "weights": str(args.weights), "onnx": str(path), "bytes": path.stat().st_size}
@@ -265,8 +269,7 @@ def cmd_export(args: argparse.Namespace) -> dict:
     images = load_data_yaml(args.calib_data).images("train")
     if not images:
         raise ConfigError(f"the train split of {args.calib_data} has no images to calibrate int8 with")
-    step = max(len(images) // args.calib_images, 1)
-    calib = images[::step][: args.calib_images]
+    calib = calibration_subset(images, args.calib_images)
     with tempfile.TemporaryDirectory() as tmp:
         fp32 = export_onnx(args.weights, Path(tmp) / "fp32.onnx", imgsz=args.imgsz)
         path = quantize_onnx(fp32, args.out, calib)

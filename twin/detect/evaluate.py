@@ -36,9 +36,10 @@ class EvalResult:
     #: Per image: (tp ``(n, 10)``, scores ``(n,)``, predicted classes ``(n,)``, label classes ``(m,)``).
     per_image: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
 
-    def bootstrap(self, resamples: int = 200, seed: int = 0) -> dict[str, float]:
-        """Spread of the mAPs over the test images (see :func:`twin.detect.metrics.bootstrap_map`)."""
-        return bootstrap_map(self.per_image, resamples, seed)
+    def bootstrap(self, resamples: int = 200, seed: int = 0, reference: EvalResult | None = None) -> dict[str, float]:
+        """Spread of the mAPs over the test images, and of the difference to ``reference`` (another model
+        on the same images) when given (see :func:`twin.detect.metrics.bootstrap_map`)."""
+        return bootstrap_map(self.per_image, resamples, seed, None if reference is None else reference.per_image)
 
     @property
     def fitness(self) -> float:

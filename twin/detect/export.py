@@ -70,16 +70,19 @@ def quantize_onnx(
     """Static int8 quantization (ONNX Runtime, QDQ) of an exported detector for fast CPU inference.
 
     Conv weights are int8 per output channel and activations uint8 with ranges from the calibration
-    images (min/max), the fast path of CPUs with AVX-512 VNNI. The Detect head's three output convs,
-    the box decoding and the CBAM gating stay in float: quantizing the decoded output (pixel boxes
-    next to probabilities in one tensor) loses most of the mAP (measured on this project's test split:
-    0.63 -> 0.25), the convs-only model keeps it (benchmarks/RESULTS.md, bench_detector fps).
+    images (min/max): the U8S8 path that CPUs with AVX-512 VNNI run fast (on CPUs without VNNI, ONNX
+    Runtime's U8S8 arithmetic can saturate; there ``reduce_range`` quantization would be the safer
+    choice). Only convs are quantized, and not the Detect head's three output convs: the box decoding,
+    CBAM's sigmoid gates and products, SiLU and the concatenations stay float. Quantizing every op
+    including the decoded output tensor, where pixel boxes sit next to probabilities, cost most of the
+    mAP when this was developed (0.63 -> 0.25 mAP@0.5:0.95 on 100 test images at 256 px); the convs-only
+    model keeps it (benchmarks/RESULTS.md, bench_detector fps).
 
     Args:
-        src: ONNX file written by :func:`export_onnx`.
+        src: Float ONNX file written by :func:`export_onnx`.
         out: ``.onnx`` file to write (class names and image size are kept in its metadata).
         calibration_images: RGB uint8 arrays or image files like the ones the model will see (a few dozen
-            training images).
+            training images; see :func:`calibration_subset`).
         imgsz: Letterbox size [px] of the calibration images (default: the exported one).
 
     Returns:
@@ -95,26 +98,30 @@ def quantize_onnx(
     )
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
-    if not calibration_images:
+    if len(calibration_images) == 0:
         raise ConfigError("int8 quantization needs calibration images (a few dozen training images)")
     reference = OnnxDetector(src, imgsz=imgsz)
-    batches = [reference.preprocess([as_rgb_image(im)])[0] for im in calibration_images]
+    if reference.quantized:
+        raise ConfigError(f"{src} is already quantized; quantize the float export (twin export without --int8)")
 
     class Reader(CalibrationDataReader):
         def __init__(self):
-            self.batches = iter(batches)
+            self.images = iter(calibration_images)
 
         def get_next(self):
-            x = next(self.batches, None)
-            return None if x is None else {"images": x}
+            im = next(self.images, None)  # one at a time: 64 letterboxed 640 px images would be 300 MB
+            return None if im is None else {"images": reference.preprocess([as_rgb_image(im)])[0]}
 
     model = onnx.load(str(src))
-    head = [n.name for n in model.graph.node if n.op_type == "Conv" and n.name.startswith(HEAD_PREFIX)]
     out = Path(out)
     with tempfile.TemporaryDirectory() as tmp:
         pre, q = os.path.join(tmp, "pre.onnx"), os.path.join(tmp, "int8.onnx")
         # the graph's symbolic (dynamic) shapes defeat the symbolic pass; ONNX shape inference suffices
         quant_pre_process(str(src), pre, skip_symbolic_shape=True)
+        nodes = onnx.load(pre).graph.node
+        head = [n.name for n in nodes if n.op_type == "Conv" and n.name.startswith(HEAD_PREFIX)]
+        if len(head) != 3:
+            raise ConfigError(f"{src}: expected the Detect head's 3 output convs ({HEAD_PREFIX}...), found {head}")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             quantize_static(
@@ -136,6 +143,12 @@ def quantize_onnx(
     proto.metadata_props.add().CopyFrom(onnx.StringStringEntryProto(key="quantized", value="int8"))
     write_bytes_atomic(out, proto.SerializeToString())
     return out
+
+
+def calibration_subset(images: Sequence[Path], count: int = 64) -> list[Path]:
+    """``count`` images spread evenly over ``images`` (a split's sorted files) for int8 calibration."""
+    step = max(len(images) // max(count, 1), 1)
+    return list(images[::step][:count])
 
 
 class OnnxDetector(BaseDetector):

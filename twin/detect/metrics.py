@@ -248,28 +248,47 @@ def coco_eval(
 
 
 def bootstrap_map(
-    per_image: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]], resamples: int = 200, seed: int = 0
+    per_image: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
+    resamples: int = 200,
+    seed: int = 0,
+    reference: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] | None = None,
 ) -> dict[str, float]:
     """How much the mAPs of a test set could move with another test set of the same size.
 
     Args:
         per_image: Per image (tp ``(n, T)``, scores ``(n,)``, predicted classes ``(n,)``, label classes
             ``(m,)``), as :class:`twin.detect.evaluate.EvalResult` keeps them.
-        resamples: Resamplings of the images with replacement.
+        resamples: Resamplings of the images with replacement (at least 2).
         seed: Seed of the resampling.
+        reference: Another model's ``per_image`` on the same images: then the same resamplings also give
+            the spread of the difference (this minus reference), paired image by image, which is what
+            decides whether two models differ (their errors on shared images move together).
 
     Returns:
-        The standard deviations of mAP@0.5 and mAP@0.5:0.95 over the resamplings (differences between two
-        models well inside them are noise) and the number of resamplings.
+        The standard deviations of mAP@0.5 and mAP@0.5:0.95 over the resamplings, with ``reference`` also
+        ``map50_95_diff_std``, and the number of resamplings.
     """
     if not per_image:
         raise ValueError("bootstrap_map needs at least one image")
+    if resamples < 2:
+        raise ValueError(f"bootstrap_map needs at least 2 resamplings, got {resamples}")
+    if reference is not None and len(reference) != len(per_image):
+        raise ValueError(f"the reference has {len(reference)} images, this result {len(per_image)}")
     rng = np.random.default_rng(seed)
     n = len(per_image)
-    m50, m = [], []
+
+    def score(images, idx):
+        return ap_per_class(*(np.concatenate([images[i][k] for i in idx], 0) for k in range(4)))
+
+    m50, m, diff = [], [], []
     for _ in range(resamples):
-        pick = [per_image[i] for i in rng.integers(0, n, n)]
-        res = ap_per_class(*(np.concatenate([x[k] for x in pick], 0) for k in range(4)))
+        idx = rng.integers(0, n, n)
+        res = score(per_image, idx)
         m50.append(res.map50)
         m.append(res.map)
-    return {"map50_std": float(np.std(m50)), "map50_95_std": float(np.std(m)), "resamples": resamples}
+        if reference is not None:
+            diff.append(res.map - score(reference, idx).map)
+    out = {"map50_std": float(np.std(m50)), "map50_95_std": float(np.std(m)), "resamples": resamples}
+    if reference is not None:
+        out["map50_95_diff_std"] = float(np.std(diff))
+    return out
