@@ -237,8 +237,14 @@ def main() -> None:
         res["torch_threads"] = threads
         b = res["budget"]
         cells = "; ".join(
-            f"{k}: mAP50 {v['map50']:.3f}, mAP50-95 {v['map50_95']:.3f} +- {v['map50_95_std']:.3f} "
-            f"({v.get('vs_baseline', '-')}), P {v['precision']:.3f}, R {v['recall']:.3f}, "
+            f"{k}: mAP50 {v['map50']:.3f}, mAP50-95 {v['map50_95']:.3f} +- {v['map50_95_std']:.3f}"
+            + (
+                f" ({v['map50_95_vs_baseline']:+.3f} vs baseline, paired std {v['map50_95_diff_std']:.3f}: "
+                f"{v['vs_baseline']})"
+                if v.get("map50_95_diff_std") is not None
+                else ""
+            )
+            + f", P {v['precision']:.3f}, R {v['recall']:.3f}, "
             f"APs {v['ap_small']:.3f}, {v['params']} params, {v['gflops_640']} GFLOPs, "
             f"{v['fps_640']} FPS, train {v['train_s']:.0f} s"
             for k, v in res["variants"].items()
