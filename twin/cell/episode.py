@@ -564,19 +564,19 @@ class SortingCell:
         if pick.set_aside_to is not None:
             self._place(pick, self._set_aside_poses(pick, plan), lead_in=plan.lift)
         else:
-            self._place(
-                pick, self._bin_poses(pick.cls, pick, plan), verify=view, lead_in=self._lift_over_bins(plan, pick)
-            )
+            poses = self._bin_poses(pick.cls, pick, plan)  # counts the part into its bin's pile first
+            top = self._carry_height(pick)
+            self._place(pick, poses, verify=view, lead_in=self._lift_over_bins(plan, top), carry_top=top)
 
     def _carry_height(self, pick: PickRecord) -> float:
         """Lowest TCP height [m] at which the held part clears every bin by CARRY_CLEARANCE."""
         tops = [b.centre[2] + max(b.wall_height, self._bin_fill.get(c, 0.0)) for c, b in self.layout.bins.items()]
         return max(tops, default=self.layout.table_height) + CARRY_CLEARANCE + min(pick.grasp.height, MAX_HANG)
 
-    def _lift_over_bins(self, plan, pick: PickRecord) -> JointTrajectory:
-        """The lift off the table, straight up to :meth:`_carry_height` when that is above the planned lift
-        point (the carry that follows may pass over other bins); the planned lift where it cannot reach."""
-        top = self._carry_height(pick)
+    def _lift_over_bins(self, plan, top: float) -> JointTrajectory:
+        """The lift off the table, straight up to TCP height ``top`` [m] (:meth:`_carry_height`) when that is
+        above the planned lift point (the carry that follows may pass over other bins); the planned lift
+        where it cannot reach."""
         if top <= plan.T_above[2, 3]:
             return plan.lift
         T_high = plan.T_grasp.copy()
@@ -607,7 +607,7 @@ class SortingCell:
         if not self._run("lift", plan_joint_move_to(ctrl, q_clear, 0.3), may_block=True):
             ctrl.stop()
             self._wait("stop", timeout=2.0, may_block=True)
-            self._run("observe", plan_joint_move_to(ctrl, self._observe_move(ctrl.read_joints()).end, 0.3))
+            self._run("observe", plan_joint_move_to(ctrl, self._observe_q(ctrl.read_joints()), 0.3))
 
     def _set_aside_poses(self, pick: PickRecord, plan) -> list[np.ndarray]:
         """Where an unsure part is put down, best first: on the free spot, turned a quarter turn about the
@@ -669,6 +669,7 @@ class SortingCell:
         T_options: list[np.ndarray],
         verify: PartView | None = None,
         lead_in: JointTrajectory | None = None,
+        carry_top: float | None = None,
     ) -> None:
         """Carry the held part over the first reachable of ``T_options``, go straight down to it (a held
         part stops swinging on the way), release, and rise straight up again (the part falls clear
@@ -678,15 +679,17 @@ class SortingCell:
         the bin and out of the camera's view: if the part left the table the placing goes on; if it is
         still there, the held part goes to the bin of the part that left instead, or is set aside.
         ``lead_in`` (the lift off the table) runs first, joined to the carrying motion without a stop.
+        With ``carry_top`` (TCP height [m] at which the part clears every bin) the arm arrives over the
+        place pose at least that high, or at TRANSFER_HEIGHT if higher, where it can reach.
         """
         cfg, ctrl = self.config, self.controller
         q_start = ctrl.read_joints() if lead_in is None else lead_in.end
         speed = cfg.holding_speed
         place, why = None, ""
-        # high above the bin first (over the other bins' piles), lower where the arm cannot reach that high
-        top = TRANSFER_HEIGHT if verify is None else max(TRANSFER_HEIGHT, self._carry_height(pick))
-        heights = [max(RETREAT_HEIGHT, top - T_options[0][2, 3]), RETREAT_HEIGHT]
-        for clearance in heights if verify is not None else heights[1:]:
+        heights = [RETREAT_HEIGHT]
+        if carry_top is not None:  # high above the bin first (over the other bins' piles), lower where it can't
+            heights.insert(0, max(RETREAT_HEIGHT, max(TRANSFER_HEIGHT, carry_top) - T_options[0][2, 3]))
+        for clearance in heights:
             for T in T_options:
                 try:
                     place = plan_pick(
@@ -771,28 +774,31 @@ class SortingCell:
             poses.append(T)
         return poses
 
-    def _observe_move(self, q_from: np.ndarray) -> JointTrajectory:
-        """Joint move from ``q_from`` to the observe pose (where the arm is out of the camera's view)."""
+    def _observe_q(self, q_from: np.ndarray) -> np.ndarray:
+        """Joints [rad] of the observe pose (where the arm is out of the camera's view) nearest ``q_from``."""
         if self._q_observe is None:
             T = top_down_pose(self.layout.observe_position)
             self._q_observe = solve_or_raise(self.ik, T, READY_QPOS, "observe").q
         # the same pose with each joint a whole turn nearer to where it is: without this a pan angle a
         # turn away swings the arm round the far side of the cell, through the other row of bins
-        target = self.ik.nearest_equivalent(self._q_observe, q_from)
+        return self.ik.nearest_equivalent(self._q_observe, q_from)
+
+    def _observe_move(self, q_from: np.ndarray) -> JointTrajectory:
+        """Joint move from ``q_from`` to the observe pose."""
         lim = self.controller.limits
-        return plan_joint_move(q_from, target, lim.qd_max, lim.qdd_max, speed=self.config.speed, dt=lim.command_period)
+        return plan_joint_move(
+            q_from, self._observe_q(q_from), lim.qd_max, lim.qdd_max, speed=self.config.speed, dt=lim.command_period
+        )
 
     def _at_observe(self) -> bool:
         """Whether the arm is at the observe pose (within FREE_TOLERANCE per joint)."""
         q = self.controller.read_joints()
-        self._observe_move(q)  # solves the observe pose once
-        return bool(np.max(np.abs(q - self.ik.nearest_equivalent(self._q_observe, q))) < FREE_TOLERANCE)
+        return bool(np.max(np.abs(q - self._observe_q(q))) < FREE_TOLERANCE)
 
     def _move_to_observe(self) -> None:
         q = self.controller.read_joints()
-        move = self._observe_move(q)
-        if np.max(np.abs(q - move.end)) >= 1e-3:
-            self._run("observe", move)
+        if np.max(np.abs(q - self._observe_q(q))) >= 1e-3:
+            self._run("observe", self._observe_move(q))
 
     def _run(self, name: str, trajectory, *, may_block: bool = False, speed: float | None = None) -> bool:
         """Execute ``trajectory`` and wait for it; False if it ``may_block`` and did not arrive.
