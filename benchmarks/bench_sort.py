@@ -1,6 +1,7 @@
 """The sorting cell end to end over many seeded episodes: success, correct bins, speed, failure causes.
 
-Each episode lays 6-12 random parts (classes uniform) on the simulated table, and the loop (``twin.cell``)
+Each episode lays 6-12 random parts (classes uniform; ``--parts MIN MAX`` for another density: the dense
+table is ``--parts 15 20``, the sparse one ``--parts 1 3``) on the simulated table, and the loop (``twin.cell``)
 sorts them with the shipped YOLOv5s-I, the hand-eye calibration made once at the start (simulated,
 REFINED), mink IK and the simulated backend; SimTruth scores where every part ended. Episodes run in
 ``--workers`` processes (one torch thread each); the real-time factor of an episode is its simulated
@@ -9,11 +10,15 @@ had about one core.
 
 Held-out seeds: the default seeds 10000.. were not used while developing the loop (that used 0..199).
 
-Targets: >= 99 % of the parts in the bin of their class, >= 10 picks per minute of simulated time, the
-loop (rendering and detection included) at least real time on 2 CPU cores.
+Targets (the standard 6-12 parts): >= 99 % of the parts in the bin of their class, >= 99.5 % of the binned
+parts in the right bin, >= 10 picks per minute of simulated time, no crashed episode, the loop (rendering and
+detection included) at least 5x real time on 2 CPU cores. The dense and sparse tables have no targets.
 
-Run: ``python benchmarks/bench_sort.py [--episodes 100] [--first-seed 10000] [--workers 2] [--json FILE]
-[--no-record]``
+The summary adds the cell time per phase and the clean picks' median cycle time (``twin.cell.report``), the
+perception time allowed on the simulated clock beside the measured wall time, and per class the sorted rate.
+
+Run: ``python benchmarks/bench_sort.py [--episodes 100] [--first-seed 10000] [--parts 6 12] [--workers 2]
+[--json FILE] [--no-record]``
 """
 
 from __future__ import annotations
@@ -47,13 +52,14 @@ def _init_worker(threads: int) -> None:
     _detector = Detector.from_checkpoint(SHIPPED_WEIGHTS)
 
 
-def _episode(job: tuple[int, str]) -> dict:
+def _episode(job: tuple[int, str, int, int]) -> dict:
     from twin.cell.simulated import random_classes, run_sim_episode
 
-    seed, calibration = job
+    seed, calibration, lo, hi = job
     t0 = time.perf_counter()
     try:
-        ep = run_sim_episode(random_classes(seed), seed=seed, detector=_detector, calibration=Path(calibration))
+        classes = random_classes(seed, lo, hi)
+        ep = run_sim_episode(classes, seed=seed, detector=_detector, calibration=Path(calibration))
     except Exception as exc:  # an episode that fails is a result too: count it, keep going
         return {"seed": seed, "crashed": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0}
     return {"seed": seed, "episode": ep, "wall_s": time.perf_counter() - t0}
@@ -63,6 +69,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--first-seed", type=int, default=10000)
+    ap.add_argument("--parts", type=int, nargs=2, default=(6, 12), metavar=("MIN", "MAX"), help="parts per table")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--json", type=Path, help="write every episode's record and truth here")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
@@ -82,7 +89,7 @@ def main() -> None:
         ctx = mp.get_context("spawn")  # no EGL context across a fork
         with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init_worker, initargs=(1,)) as pool:
             results = []
-            for i, r in enumerate(pool.map(_episode, [(s, str(calibration)) for s in seeds])):
+            for i, r in enumerate(pool.map(_episode, [(s, str(calibration), *args.parts) for s in seeds])):
                 results.append(r)
                 ep = r.get("episode")
                 status = r.get("crashed") or (
@@ -96,8 +103,11 @@ def main() -> None:
     summary = summarise([e.record for e in episodes], [e.truth for e in episodes])
     rtf = [e.record.sim_time / e.record.wall_time for e in episodes if e.record.wall_time > 0]
     t = summary["truth"]
+    lo, hi = args.parts
+    standard = (lo, hi) == (6, 12)
     result = {
         "episodes": args.episodes,
+        "parts_per_table": [lo, hi],
         "seeds": [args.first_seed, args.first_seed + args.episodes - 1],
         "workers": args.workers,
         "crashed": crashed,
@@ -106,22 +116,31 @@ def main() -> None:
         "real_time_factor_min_episode": round(min(rtf), 2) if rtf else None,
         "bench_wall_s": round(total_wall, 1),
         "targets": {
-            "correct_bin_rate_ge_0.99": t["correct_bin_rate"] >= 0.99,
             "sorted_rate_ge_0.99": t["sorted_rate"] >= 0.99,
+            "correct_bin_rate_ge_0.995": t["correct_bin_rate"] >= 0.995,
             "picks_per_minute_ge_10": summary["picks_per_minute_sim"] >= 10,
-            "real_time": bool(rtf) and min(rtf) >= 1.0,
-        },
+            "no_crash": not crashed,
+            "real_time_factor_ge_5": bool(rtf) and min(rtf) >= 5.0,
+        }
+        if standard
+        else "none (a harder table, reported beside the standard one)",
     }
     if args.json:
         write_json_atomic(args.json, {**result, "per_episode": [e.to_dict() for e in episodes]})
+    tl = summary["timeline"]
+    shares = ", ".join(f"{k} {v * 100:.0f} %" for k, v in tl["phase_share"].items())
+    per_class = ", ".join(f"{c} {v['sorted_rate'] * 100:.1f} %" for c, v in t["per_class"].items())
     line = (
-        f"{args.episodes} episodes (seeds {args.first_seed}..{args.first_seed + args.episodes - 1}, 6-12 parts, "
+        f"{args.episodes} episodes (seeds {args.first_seed}..{args.first_seed + args.episodes - 1}, {lo}-{hi} parts, "
         f"{t['parts']} parts): {t['correct_bin']} in the right bin = sorted {t['sorted_rate'] * 100:.1f} %, "
         f"correct-bin rate {t['correct_bin_rate'] * 100:.2f} % ({t['mis_sorted']} mis-sorted, {t['left_on_table']} "
         f"left, {t['lost_on_floor']} on the floor); pick success {summary['pick_success_rate'] * 100:.1f} % of "
         f"{summary['attempts']} attempts; {summary['picks_per_minute_sim']} picks/min sim; real-time factor median "
         f"{result['real_time_factor_median_episode']} (min {result['real_time_factor_min_episode']}, "
-        f"{args.workers} workers); {len(crashed)} crashed; failures {summary['failures']}"
+        f"{args.workers} workers); {len(crashed)} crashed; failures {summary['failures']}; cell time {shares}; "
+        f"clean pick {tl['clean_pick_cycle_median_s']} s median of {tl['clean_picks']}; perception allowed "
+        f"{tl['perception_allowed_s']} s per frame (wall here median {tl['perception_wall_median_s']} s, max "
+        f"{tl['perception_wall_max_s']} s); sorted per class: {per_class}"
     )
     if args.no_record:
         import json

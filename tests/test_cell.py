@@ -218,12 +218,28 @@ def test_short_episode_clears_the_table_into_the_right_bins(detector, calibratio
     assert summary["truth"]["correct_bin_rate"] == 1.0 and summary["truth"]["sorted_rate"] == 1.0
     assert "3 of 3 parts in the right bin" in format_summary(summary)
     assert keeper.first is not None and keeper.last is not None
+    rec = ep.record
+    # the cell's time split into phases, every second counted once
+    assert sum(rec.phases.values()) == pytest.approx(rec.sim_time, abs=1e-6)
+    for p in rec.picks:
+        if p.outcome == PLACED:
+            assert {"approach", "grasp", "carry", "place"} <= set(p.phases)
+    # the simulated clock stands while the host computes: each frame's detections cost perception_time
+    # on it, except where they were found while the arm moved (the check frame taken while carrying, the
+    # next look while rising from the bin): only the frames from the observe pose are waited for
+    assert rec.perception_time == CellConfig().perception_time
+    assert rec.frames >= 2 * rec.placed + 1
+    assert rec.phases["perception"] <= 2 * rec.perception_time + 1e-9
+    assert len(rec.perception_wall) == rec.frames
 
 
 def test_same_loop_through_the_serial_backend(detector, calibration):
     ep = run_sim_episode(THREE, seed=1, detector=detector, calibration=calibration, backend="serial", time_scale=8.0)
     assert ep.record.stop_reason == "table clear"
     assert ep.truth.final == THREE
+    # the cabinet's clock runs by itself: no time is added for the detections, it showed on that clock
+    assert ep.record.perception_time == 0.0
+    assert sum(ep.record.phases.values()) == pytest.approx(ep.record.sim_time, abs=0.05)
 
 
 class BumpFirstPart(EpisodeObserver):

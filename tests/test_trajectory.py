@@ -11,11 +11,13 @@ from twin.control.ik import ArmIK, top_down_pose
 from twin.control.kinematics import tcp_positions
 from twin.control.safety import MotionLimits
 from twin.control.trajectory import (
+    JERK_PER_ACCEL,
     JointTrajectory,
     Trapezoid,
     concatenate,
     plan_cartesian_line,
     plan_joint_move,
+    ruckig_profile,
     stop_profile,
 )
 from twin.errors import ConfigError, UnreachableError
@@ -62,10 +64,13 @@ def test_joint_move_is_as_fast_as_the_bottleneck_joint_allows() -> None:
     q0 = np.zeros(6)
     q1 = np.array([2.0, 0.5, -0.3, 0.0, 1.0, 0.2])
     traj = plan_joint_move(q0, q1, LIMITS.qd_max, LIMITS.qdd_max)
-    # joint 0 alone: trapezoid over 2 rad at pi rad/s and 4 rad/s^2
-    alone = Trapezoid.plan(2.0, np.pi, 4.0).duration
-    # on the 8 ms command grid: the first multiple of 8 ms at or after the profile's end
-    assert alone <= traj.duration < alone + 0.008
+    # joint 0 alone: the jerk-limited profile over 2 rad at pi rad/s, 4 rad/s^2 and 100 rad/s^3
+    t_alone, *_ = ruckig_profile([0.0], [2.0], np.pi, 4.0, 4.0 * JERK_PER_ACCEL)
+    alone = t_alone[-1]
+    assert alone - 0.008 < traj.duration <= alone + 1e-12
+    # the jerk ramps cost little over the acceleration-limited trapezoid (which is a lower bound)
+    trapezoid = Trapezoid.plan(2.0, np.pi, 4.0).duration
+    assert trapezoid < traj.duration < trapezoid + 2 / JERK_PER_ACCEL
     assert np.allclose(np.diff(traj.times), 0.008, rtol=0, atol=1e-12)
     # at the peak one joint is at its speed limit or at its acceleration limit for the whole ramp
     assert np.abs(traj.velocities[:, 0]).max() == pytest.approx(np.pi, rel=1e-6) or np.allclose(
@@ -73,6 +78,45 @@ def test_joint_move_is_as_fast_as_the_bottleneck_joint_allows() -> None:
     )
     slow = plan_joint_move(q0, q1, LIMITS.qd_max, LIMITS.qdd_max, speed=0.5)
     assert slow.duration == pytest.approx(2 * traj.duration, rel=0.01)
+
+
+def test_a_move_that_hands_over_arrives_moving_and_joins_the_next_without_a_stop(ik: ArmIK) -> None:
+    """Approach -> descent as the cell blends them: the line starts at 0.3 m/s, the joint move ends at the
+    line's first velocity; the joined motion is continuous in velocity and quicker than stopping between."""
+    T_above = top_down_pose([0.50, 0.10, 0.12], yaw=0.4)
+    T_grasp = top_down_pose([0.50, 0.10, 0.04], yaw=0.4)
+    q_above = ik.solve(T_above, READY_QPOS).q
+    lim = (LIMITS.qd_max, LIMITS.qdd_max)
+    line = plan_cartesian_line(ik, T_above, T_grasp, q_above, *lim, tcp_speed=0.5, tcp_accel=1.0, v_start=0.3)
+    p = tcp_positions(line.positions[:2])
+    assert np.linalg.norm(p[1] - p[0]) / line.times[1] == pytest.approx(0.3, rel=0.05)  # leaves at 0.3 m/s
+    approach = plan_joint_move(READY_QPOS, q_above, *lim, v_goal=line.velocities[0])
+    np.testing.assert_allclose(approach.end, q_above, atol=1e-9)
+    np.testing.assert_allclose(approach.velocities[-1], line.velocities[0], atol=1e-9)
+    joined = approach.then(line)
+    _assert_within_limits(joined, LIMITS.qd_max, LIMITS.qdd_max)
+    # no stop at the join: the joints pass it at the line's starting speed (the finite differences too,
+    # which _assert_within_limits bounds, so there is no jump in speed either)
+    k = len(approach.times) - 1
+    v_fd = (joined.positions[k + 1] - joined.positions[k - 1]) / (joined.times[k + 1] - joined.times[k - 1])
+    assert np.linalg.norm(line.velocities[0]) > 0.2
+    np.testing.assert_allclose(v_fd, line.velocities[0], atol=0.05)
+    stopping = plan_joint_move(READY_QPOS, q_above, *lim).then(
+        plan_cartesian_line(ik, T_above, T_grasp, q_above, *lim, tcp_speed=0.5, tcp_accel=1.0)
+    )
+    assert joined.duration < stopping.duration - 0.1
+    # and the lift hands over to a carry the same way
+    lift = plan_cartesian_line(ik, T_grasp, T_above, line.end, *lim, tcp_speed=0.5, tcp_accel=1.0, v_end=0.3)
+    carry = plan_joint_move(lift.end, READY_QPOS, *lim, v_start=lift.velocities[-1])
+    np.testing.assert_allclose(carry.velocities[0], lift.velocities[-1], atol=1e-12)
+    np.testing.assert_allclose(carry.end, READY_QPOS, atol=1e-9)
+    np.testing.assert_allclose(carry.velocities[-1], 0.0, atol=1e-12)
+    _assert_within_limits(lift.then(carry), LIMITS.qd_max, LIMITS.qdd_max)
+
+
+def test_a_boundary_speed_beyond_the_limits_is_refused() -> None:
+    with pytest.raises(UnreachableError, match="no time-optimal profile"):
+        plan_joint_move(np.zeros(6), np.full(6, 0.3), LIMITS.qd_max, LIMITS.qdd_max, v_goal=np.full(6, 5.0))
 
 
 def test_trapezoid_profile_reaches_the_distance_at_rest() -> None:

@@ -71,6 +71,11 @@ class CellConfig:
         blocked_retreat_speed: The fraction (0, 1] of the joint move back up after a place descent that
             stopped on something (there is no straight line from where it stopped).
         tcp_speed: TCP speed [m/s] on the straight descents and lifts.
+        tcp_accel: TCP acceleration [m/s^2] on the straight descents and lifts.
+        descent_entry_speed: TCP speed [m/s] at which the approach hands over to the straight descent onto
+            a part, without stopping above it (0: stop there).
+        lift_exit_speed: TCP speed [m/s] at which the straight lift off the table hands over to the carry,
+            without stopping at its top (0: stop there).
         carry_clearance: Height [m] of a carried part's underside above every bin's walls (or its
             estimated pile) at the top of the lift and over the bin: a pile can stand above the walls,
             and a carry that brushes one knocks parts into the next bin. The joint-space carry between
@@ -89,11 +94,18 @@ class CellConfig:
             lay, so it leaves its neighbours behind.
         spot_edge: Distance [m] a set-aside spot keeps from the pick region's edge.
         spot_cell: Cell size [m] of the free-spot search.
+        perception_time: Time [s] from a frame's capture until its detections are ready on the cell's computer,
+            allowed on the clock of a backend that stands still while the host computes (the synchronous
+            simulation; other clocks run on by themselves), and the time the loop plans with when it takes
+            the check frame while the arm carries a part. Default: what one frame at 640 x 480 takes on
+            one core of the 2-core development machine (benchmarks/bench_sort.py reports the measured
+            median and maximum beside it).
         blocked_after: Time [s] past its planned end after which a motion that may meet resistance counts
             as blocked (short: the servos press hard against whatever stops them).
         motion_timeout: Time [s] past its planned end after which a motion through free space has failed
             (the episode stops with an error: check the cabinet).
         stop_timeout: Time [s] the arm is given to come to rest after a stop.
+        check_period: Shortest wait [s] for a motion that is already past its time (one check of the arm).
         arrive_tolerance: Joint tolerance [rad] at which a descent (or a wait in place) counts as arrived.
         free_tolerance: Joint tolerance [rad] at which a move through free space counts as arrived (the
             next segment starts while the servos close the last millimetres).
@@ -131,6 +143,9 @@ class CellConfig:
     back_off_speed: float = 0.3
     blocked_retreat_speed: float = 0.5
     tcp_speed: float = 0.5
+    tcp_accel: float = 1.0
+    descent_entry_speed: float = 0.3
+    lift_exit_speed: float = 0.3
     carry_clearance: float = 0.05
     transfer_height: float = 0.20
     max_hang: float = 0.09
@@ -141,10 +156,12 @@ class CellConfig:
     spot_leave: float = 0.03
     spot_edge: float = 0.08
     spot_cell: float = 0.005
+    perception_time: float = 0.25
     # when a motion has arrived, is blocked, or failed
     blocked_after: float = 0.6
     motion_timeout: float = 10.0
     stop_timeout: float = 2.0
+    check_period: float = 0.01
     arrive_tolerance: float = 5e-3
     free_tolerance: float = 2e-2
     shoulder_lift_range: tuple[float, float] = (-math.pi, 0.0)
@@ -254,6 +271,9 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "back_off_speed": _SPEED,
     "blocked_retreat_speed": _SPEED,
     "tcp_speed": _POSITIVE,
+    "tcp_accel": _POSITIVE,
+    "descent_entry_speed": _NOT_NEGATIVE,
+    "lift_exit_speed": _NOT_NEGATIVE,
     "carry_clearance": _NOT_NEGATIVE,
     "transfer_height": _NOT_NEGATIVE,
     "max_hang": _NOT_NEGATIVE,
@@ -264,9 +284,11 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "spot_leave": _NOT_NEGATIVE,
     "spot_edge": _NOT_NEGATIVE,
     "spot_cell": _POSITIVE,
+    "perception_time": _NOT_NEGATIVE,
     "blocked_after": _POSITIVE,
     "motion_timeout": _POSITIVE,
     "stop_timeout": _POSITIVE,
+    "check_period": _POSITIVE,
     "arrive_tolerance": _POSITIVE,
     "free_tolerance": _POSITIVE,
     "shoulder_lift_range": (lambda r: r[0] < r[1], "[min, max] with min < max"),

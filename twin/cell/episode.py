@@ -39,10 +39,20 @@ from twin.cell.choice import SpotCounter
 from twin.cell.config import CellConfig
 from twin.cell.grasp import Grasp, GraspPlanner
 from twin.cell.layout import CellLayout
-from twin.cell.motion import CellArm, cell_ik
+from twin.cell.motion import CellArm, cell_ik, check_time, clear_time
 from twin.cell.perception import PartView, Perception, check_frame
 from twin.cell.placing import BinFill
-from twin.cell.records import DROPPED, MISSED, PLACED, SET_ASIDE, EpisodeObserver, EpisodeRecord, PickRecord, left_entry
+from twin.cell.records import (
+    DROPPED,
+    MISSED,
+    PLACED,
+    SET_ASIDE,
+    EpisodeObserver,
+    EpisodeRecord,
+    PhaseTimer,
+    PickRecord,
+    left_entry,
+)
 from twin.control.controller import Controller
 from twin.control.ik import ArmIK
 from twin.control.motions import PickPlan, plan_pick
@@ -59,11 +69,14 @@ class Look:
         index: Frame number in the episode (0-based).
         frame: The frame as a real camera delivers it (no segmentation).
         views: The localised detections that may be parts to pick.
+        ready_at: Clock time [s] from which the detections may be acted on (the capture time, plus the
+            ``perception_time`` allowed where the controller's clock stands while the host computes).
     """
 
     index: int
     frame: Frame
     views: list[PartView]
+    ready_at: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -128,6 +141,8 @@ class SortingCell:
         self.arm = CellArm(controller, self.ik, layout, self.config, self.observers, READY_QPOS)
         self.bin_fill = BinFill()
         self._stop = threading.Event()
+        self._next_look: Look | None = None  # a frame taken over the bins while the arm rose from a release
+        self._timer = PhaseTimer(self.arm.clock)
 
     def stop(self) -> None:
         """Ask the loop to end after the current pick (thread and signal safe)."""
@@ -144,8 +159,11 @@ class SortingCell:
         set_aside = SpotCounter(cfg.same_spot)  # set-asides of unsure parts per spot they were put down
         failures = 0
         looked_again = False  # whether the last frame was the second look from the observe pose
+        self._next_look = None
+        self._timer = timer = PhaseTimer(self.arm.clock)
         try:
             self.controller.open_gripper()
+            timer.enter("observe")
             self.arm.move_to_observe()
             while True:
                 if self._stop.is_set():
@@ -155,11 +173,14 @@ class SortingCell:
                     rec.stop_reason = f"reached {cfg.max_picks} pick attempts"
                     break
                 t_frame = time.perf_counter()
-                look = self._look(rec)
+                timer.enter("perception")
+                look, self._next_look = self._next_look or self._look(rec), None
+                self.controller.wait_until_clock(look.ready_at)  # the detections are ready from here on
                 chosen, left = self._choose(look, failed, set_aside)
                 if chosen is None and not looked_again and not self.arm.at_observe():
                     # over a bin row the arm may still hide a corner of the table: look once more from
                     # the observe pose before ending
+                    timer.enter("observe")
                     self.arm.move_to_observe()
                     looked_again = True
                     continue
@@ -184,6 +205,8 @@ class SortingCell:
                 self._pick_and_place(Attempt(rec, look, chosen), pick)
                 pick.sim_time = self.arm.clock() - t_sim
                 pick.wall_time = time.perf_counter() - t_frame
+                pick.phases = timer.take()
+                _add(rec.phases, pick.phases)
                 rec.picks.append(pick)
                 for o in self.observers:
                     o.on_pick(pick)
@@ -204,6 +227,8 @@ class SortingCell:
             self.arm.halt()
             raise
         finally:
+            _add(rec.phases, timer.take())
+            rec.perception_time = self._perception_allowance()
             rec.sim_time = self.arm.clock() - t_sim0
             rec.wall_time = time.perf_counter() - t_wall0
             for o in self.observers:
@@ -213,10 +238,22 @@ class SortingCell:
     # ---- perception and choice ----------------------------------------------------------------
 
     def _look(self, rec: EpisodeRecord) -> Look:
-        """Take a frame (counted in ``rec.frames``), detect, localise, and keep the detections that may be
-        parts to pick; the others are counted by reason in ``rec.ignored``."""
+        """Take a frame and find the parts in it (:meth:`_perceive`)."""
+        frame, t_capture = self._capture()
+        return self._perceive(rec, frame, t_capture)
+
+    def _capture(self) -> tuple[Frame, float]:
+        """A frame from the camera, checked, and the clock time [s] it was taken at."""
         frame = self.camera.capture()
         check_frame(frame, self.camera.intrinsics)
+        return frame, self.arm.clock()
+
+    def _perceive(self, rec: EpisodeRecord, frame: Frame, t_capture: float) -> Look:
+        """Detect and localise in ``frame`` (counted in ``rec.frames``, its wall time in
+        ``rec.perception_wall``), and keep the detections that may be parts to pick; the others are counted
+        by reason in ``rec.ignored``. The arm may be moving meanwhile; the look is ready at
+        ``t_capture + perception_time`` on a clock that stands while the host computes."""
+        t_wall = time.perf_counter()
         index = rec.frames
         rec.frames += 1
         # decisions see what a real camera delivers: no segmentation
@@ -225,9 +262,15 @@ class SortingCell:
         _count(rec.ignored, ignored)
         views, ignored = choice.screen_views(self.perception.localise(seen, known), self.layout, self.config)
         _count(rec.ignored, ignored)
+        rec.perception_wall.append(time.perf_counter() - t_wall)
         for o in self.observers:
             o.on_frame(index, frame, views)
-        return Look(index, seen, views)
+        return Look(index, seen, views, t_capture + self._perception_allowance())
+
+    def _perception_allowance(self) -> float:
+        """Cell time [s] a frame's detections take: ``perception_time`` where the controller's clock stands
+        while the host computes, else 0 (that clock ran on by itself)."""
+        return self.config.perception_time if self.controller.clock_stands_while_idle else 0.0
 
     def _choose(self, look: Look, failed: SpotCounter, set_aside: SpotCounter) -> tuple[Choice | None, list[dict]]:
         """The part to handle next, or None, and the reasons the parts not chosen cannot be handled now.
@@ -263,6 +306,8 @@ class SortingCell:
                         clearance=cfg.approach_clearance,
                         speed=cfg.speed,
                         tcp_speed=cfg.tcp_speed,
+                        tcp_accel=cfg.tcp_accel,
+                        entry_speed=cfg.descent_entry_speed,
                     )
                 except UnreachableError as exc:
                     left.append(left_entry(v, f"unreachable: {exc}"))
@@ -283,27 +328,34 @@ class SortingCell:
         if self.controller.read_gripper() < self.config.min_held_opening:
             self.controller.open_gripper()
         if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
+            self._timer.enter("observe")
             self.arm.move_to_observe()
 
     def _pick_and_place_steps(self, attempt: Attempt, pick: PickRecord) -> None:
-        cfg, ctrl, plan = self.config, self.controller, attempt.chosen.plan
+        cfg, ctrl, plan, timer = self.config, self.controller, attempt.chosen.plan, self._timer
         ctrl.open_gripper(pick.grasp.opening)
         # approach and descent as one motion: no stop above the part
+        timer.enter("approach")
         if not self.arm.run("descend", plan.approach.then(plan.descend), may_block=True):
             # the arm or fingers met something the frame did not show: stop, back off, count a failed attempt
             pick.outcome, pick.stage = MISSED, "descend (blocked)"
+            timer.enter("recovery")
             self.arm.back_off(plan.descend.start)
             return
+        timer.enter("grasp")
         ctrl.close_gripper(cfg.grip_force)
         # the fingers may keep creeping on a part that rolls between them: read the opening anyway
         self.arm.wait("close", timeout=cfg.settle_time + cfg.close_margin, may_block=True)
         pick.held_opening = ctrl.read_gripper()
         if pick.held_opening < cfg.min_held_opening:
             pick.outcome, pick.stage = MISSED, "close"
+            timer.enter("recovery")
             ctrl.open_gripper(pick.grasp.opening)
             self.arm.run("lift", plan.lift)
             return
-        # lift and carry as one motion (a part lost on the way shows when the arm arrives)
+        # lift, carry and go down over the place as one motion (a part lost on the way shows at the check
+        # frame or when the arm arrives)
+        timer.enter("carry")
         if pick.set_aside_to is not None:
             poses = placing.set_aside_poses(plan.T_grasp, pick.set_aside_to, cfg)
             self._place(attempt, pick, poses, lead_in=plan.lift)
@@ -328,22 +380,32 @@ class SortingCell:
         lead_in: JointTrajectory | None = None,
         carry_top: float | None = None,
     ) -> None:
-        """Carry the held part over the first reachable of ``T_options``, go straight down to it (a held
-        part stops swinging on the way), release, and rise straight up again (the part falls clear
-        instead of being swept along).
+        """Carry the held part over the first reachable of ``T_options`` and straight down to it in one
+        motion (a held part stops swinging on the way down), release, and rise straight up again (the
+        part falls clear instead of being swept along).
 
-        With ``verify``, a frame is taken while the arm is over the bin and out of the camera's view: if
-        the chosen part left the table the placing goes on; if it is still there, the held part goes to
-        the bin of the part that left instead, or is set aside. ``lead_in`` (the lift off the table) runs
-        first, joined to the carrying motion without a stop. With ``carry_top`` (TCP height [m] at which
-        the part clears every bin) the arm arrives over the place pose at least that high, or at
-        ``transfer_height`` if higher, where it can reach (:func:`placing.carry_clearances`).
+        With ``verify``, a frame is taken as soon as the arm has left the camera's view of the table, and
+        its detections are found while the arm carries on: if the chosen part left the table the placing
+        goes on; if it is still there, the arm stops and the held part goes to the bin of the part that
+        left instead, or is set aside. Where the detections would not be ready before the arm goes down,
+        it stops over the place for them. ``lead_in`` (the lift off the table) runs first, joined to the
+        carry without a stop. With ``carry_top`` (TCP height [m] at which the part clears every bin) the
+        arm arrives over the place pose at least that high, or at ``transfer_height`` if higher, where it
+        can reach (:func:`placing.carry_clearances`).
         """
-        cfg, ctrl, T_grasp = self.config, self.controller, attempt.chosen.plan.T_grasp
+        cfg, ctrl, T_grasp, timer = self.config, self.controller, attempt.chosen.plan.T_grasp, self._timer
         q_start = ctrl.read_joints() if lead_in is None else lead_in.end
         speed = cfg.holding_speed
         clearances = placing.carry_clearances(carry_top, T_options[0][2, 3], cfg)
-        place, why = self.arm.plan_over(q_start, T_options, clearances, speed)
+        v_start = None if lead_in is None else lead_in.velocities[-1]  # the carry takes over from the lift
+        place, why = self.arm.plan_over(q_start, T_options, clearances, speed, v_start, cfg.descent_entry_speed)
+        check_at = None
+        if place is not None and verify:
+            check_at = check_time(
+                self.layout, place.approach if lead_in is None else lead_in.then(place.approach), cfg.perception_time
+            )
+            if check_at is None:  # no time to check while moving: stop over the place for the frame
+                place, why = self.arm.plan_over(q_start, T_options, clearances, speed, v_start)
         if place is None:
             spot = None if pick.set_aside_to is not None else self._free_spot(attempt.look.frame)
             if spot is None:
@@ -353,10 +415,29 @@ class SortingCell:
             self._place(attempt, pick, placing.set_aside_poses(T_grasp, spot, cfg), lead_in=lead_in)
             return
         carry = place.approach if lead_in is None else lead_in.then(place.approach)
-        if not self.arm.run("transfer", carry, speed=speed, may_block=True):
+        stops_over = verify and check_at is None
+        running = self.arm.start("transfer", carry if stops_over else carry.then(place.descend), speed=speed)
+        held: str | None = pick.cls
+        if check_at is not None:
+            ctrl.wait_until_clock(running.started + check_at)
+            if ctrl.read_gripper() < cfg.min_held_opening:
+                pick.outcome, pick.stage = DROPPED, "transfer"
+                self.arm.stop()
+                return
+            held, over_bin = self._check_held(attempt, pick)
+            ctrl.wait_until_clock(over_bin.ready_at)
+            if held != pick.cls:
+                self.arm.stop()  # not over the bin it was meant for: stop and go where the held part belongs
+                self._reroute(attempt, pick, held, over_bin, place.T_above)
+                return
+        arrived = self.arm.finish(running, may_block=True, tolerance=cfg.arrive_tolerance)
+        descended = not stops_over and running.passed(ctrl.read_joints()) >= len(carry.times)
+        timer.enter("place", at=running.started + carry.duration)
+        if not arrived and not descended:
             # the arm or the part met something on the way: go back the way it came (that was free), put
             # the part down over the table there, and start again from a frame
             pick.outcome, pick.stage = DROPPED, "transfer (blocked)"
+            timer.enter("recovery")
             self.arm.stop()
             back = carry.start if lead_in is None else lead_in.end
             if self.arm.run("lift", self.arm.move_to(back, cfg.back_off_speed), may_block=True):
@@ -366,20 +447,14 @@ class SortingCell:
         if ctrl.read_gripper() < cfg.min_held_opening:
             pick.outcome, pick.stage = DROPPED, "transfer"
             return
-        if verify and self.layout.camera_clear(ctrl.read_tcp_pose()[:3, 3]):
-            over_bin = self._look(attempt.record)
-            held, pick.note = choice.held_class(attempt.chosen.view, attempt.look.views, over_bin.views, cfg)
-            if held != pick.cls:
-                pick.held_class = held
-                if held is None:
-                    pick.set_aside_to = self._free_spot(over_bin.frame)
-                    if pick.set_aside_to is not None:
-                        self._place(attempt, pick, placing.set_aside_poses(T_grasp, pick.set_aside_to, cfg))
-                        return
-                    held = pick.cls  # nowhere to put it down: the detected class's bin is the best guess
-                self._place(attempt, pick, self._bin_poses(held, pick, place.T_above))
-                return
-        arrived = self.arm.run("descend", place.descend, may_block=True, speed=speed)
+        if stops_over:
+            if self.layout.camera_clear(ctrl.read_tcp_pose()[:3, 3]):
+                held, over_bin = self._check_held(attempt, pick)
+                ctrl.wait_until_clock(over_bin.ready_at)
+                if held != pick.cls:
+                    self._reroute(attempt, pick, held, over_bin, place.T_above)
+                    return
+            arrived = self.arm.run("descend", place.descend, may_block=True, speed=speed)
         if not arrived:
             self.arm.stop()  # something higher than expected under the part: release where the arm stopped
         pick.outcome = SET_ASIDE if pick.set_aside_to is not None else PLACED
@@ -388,12 +463,46 @@ class SortingCell:
         retreat = place.lift if arrived else self.arm.move_to(place.descend.start, cfg.blocked_retreat_speed)
         if not self.layout.camera_clear(self.ik.forward(retreat.end)[:3, 3]):
             retreat = retreat.then(self.arm.observe_move(retreat.end))  # on to where the camera sees the table
-        self.arm.run("retreat", retreat)
+        # the next frame is taken as soon as the rising arm is out of the camera's view, and its detections
+        # are found while it rises on
+        clear_at = clear_time(self.layout, retreat)
+        rising = self.arm.start("retreat", retreat)
+        if clear_at is not None:
+            ctrl.wait_until_clock(rising.started + clear_at)
+            self._next_look = self._perceive(attempt.record, *self._capture())
+        self.arm.finish(rising)
+
+    def _check_held(self, attempt: Attempt, pick: PickRecord) -> tuple[str | None, Look]:
+        """The frame over the bins: which part the fingers hold (:func:`choice.held_class`), and the look."""
+        over_bin = self._look(attempt.record)
+        held, pick.note = choice.held_class(attempt.chosen.view, attempt.look.views, over_bin.views, self.config)
+        return held, over_bin
+
+    def _reroute(
+        self, attempt: Attempt, pick: PickRecord, held: str | None, over_bin: Look, T_held: np.ndarray
+    ) -> None:
+        """The check frame found that the fingers hold another part than planned (class ``held``, None if
+        unknown): take it to that class's bin, or set it down on a free spot of the table."""
+        pick.held_class = held
+        if held is None:
+            pick.set_aside_to = self._free_spot(over_bin.frame)
+            if pick.set_aside_to is not None:
+                self._place(
+                    attempt, pick, placing.set_aside_poses(attempt.chosen.plan.T_grasp, pick.set_aside_to, self.config)
+                )
+                return
+            held = pick.cls  # nowhere to put it down: the detected class's bin is the best guess
+        self._place(attempt, pick, self._bin_poses(held, pick, T_held))
 
 
 def _count(counts: dict[str, int], reasons: list[str]) -> None:
     for why in reasons:
         counts[why] = counts.get(why, 0) + 1
+
+
+def _add(totals: dict[str, float], times: dict[str, float]) -> None:
+    for phase, t in times.items():
+        totals[phase] = totals.get(phase, 0.0) + t
 
 
 # with the names that moved out of this module (cli.py, twin/viz/sort.py, docs/pictures.py import them from here)

@@ -10,14 +10,16 @@ and the lift high enough to carry a part over the bins.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from twin.cell.config import CellConfig
 from twin.cell.layout import CellLayout
 from twin.cell.records import EpisodeObserver
-from twin.control.controller import Controller
+from twin.control.controller import Controller, SentMotion
 from twin.control.ik import ArmIK, top_down_pose
+from twin.control.kinematics import tcp_positions
 from twin.control.motions import PickPlan, plan_pick, solve_or_raise
 from twin.control.safety import check_workspace
 from twin.control.trajectory import JointTrajectory, plan_cartesian_line, plan_joint_move
@@ -26,6 +28,19 @@ from twin.geometry import rotation_about_z
 
 #: Joint distance [rad] to the observe pose below which the arm is already there (no move is sent).
 AT_OBSERVE = 1e-3
+
+
+@dataclass(frozen=True)
+class Running:
+    """A motion sent by :meth:`CellArm.start`: its name, what the controller took, the clock [s] when sent."""
+
+    name: str
+    sent: SentMotion
+    started: float
+
+    def passed(self, q: np.ndarray) -> int:
+        """Index of the sample of the sent trajectory nearest joints ``q`` [rad] (how far the arm got)."""
+        return int(np.argmin(np.abs(self.sent.trajectory.positions - q).max(axis=1)))
 
 
 def cell_ik(shoulder_lift_range: tuple[float, float] | None = None) -> ArmIK:
@@ -66,14 +81,27 @@ class CellArm:
         Moves through free space (approach, transfer, retreat, observe) count as arrived within
         ``free_tolerance``, so the next segment starts while the servos close the last millimetres; the
         descents, where the fingers meet the part, wait for ``arrive_tolerance``."""
+        return self.finish(self.start(name, trajectory, speed=speed), may_block=may_block)
+
+    def start(self, name: str, trajectory: JointTrajectory, *, speed: float | None = None) -> Running:
+        """Send ``trajectory`` (the ``name`` motion) and return at once; :meth:`finish` waits for it."""
         cfg = self.config
+        t0 = self.clock()
         try:
             sent = self.controller.move_joints(trajectory, speed=cfg.speed if speed is None else speed)
         except SafetyLimitError as exc:
             raise MotionError(f"the {name} motion was refused by the safety layer: {exc}") from exc
-        timeout = sent.duration + (cfg.blocked_after if may_block else cfg.motion_timeout)
-        tolerance = cfg.arrive_tolerance if name == "descend" else cfg.free_tolerance
-        return self.wait(name, timeout=timeout, may_block=may_block, tolerance=tolerance)
+        return Running(name, sent, t0)
+
+    def finish(self, running: Running, *, may_block: bool = False, tolerance: float | None = None) -> bool:
+        """Wait for a motion from :meth:`start` to arrive (within ``tolerance`` [rad]; default as :meth:`run`
+        says); the waiting ends ``blocked_after`` (may block) or ``motion_timeout`` past its planned end."""
+        cfg = self.config
+        end = running.started + running.sent.duration + (cfg.blocked_after if may_block else cfg.motion_timeout)
+        if tolerance is None:
+            tolerance = cfg.arrive_tolerance if running.name == "descend" else cfg.free_tolerance
+        timeout = max(end - self.clock(), cfg.check_period)
+        return self.wait(running.name, timeout=timeout, may_block=may_block, tolerance=tolerance)
 
     def wait(
         self, name: str, timeout: float | None = None, *, may_block: bool = False, tolerance: float | None = None
@@ -102,11 +130,18 @@ class CellArm:
         return plan_joint_move_to(self.controller, q_goal, speed)
 
     def plan_over(
-        self, q_start: np.ndarray, T_options: Sequence[np.ndarray], clearances: Sequence[float], speed: float
+        self,
+        q_start: np.ndarray,
+        T_options: Sequence[np.ndarray],
+        clearances: Sequence[float],
+        speed: float,
+        v_start: np.ndarray | None = None,
+        entry_speed: float = 0.0,
     ) -> tuple[PickPlan | None, str]:
-        """The motion from ``q_start`` down to the first reachable of ``T_options`` (tool poses, best first),
-        arriving over it at the first of ``clearances`` [m] that works, at ``speed``; (plan, "") or (None,
-        why the last try failed)."""
+        """The motion from ``q_start`` (moving at joint velocities ``v_start`` [rad/s], default at rest) down
+        to the first reachable of ``T_options`` (tool poses, best first), arriving over it at the first of
+        ``clearances`` [m] that works, at ``speed``, handing over to the descent at TCP speed
+        ``entry_speed`` [m/s] (0: at rest over the pose); (plan, "") or (None, why the last try failed)."""
         why = ""
         for clearance in clearances:
             for T in T_options:
@@ -119,6 +154,9 @@ class CellArm:
                         clearance=clearance,
                         speed=speed,
                         tcp_speed=self.config.tcp_speed,
+                        tcp_accel=self.config.tcp_accel,
+                        v_start=v_start,
+                        entry_speed=entry_speed,
                     )
                     return plan, ""
                 except UnreachableError as exc:
@@ -136,13 +174,12 @@ class CellArm:
             self.run("observe", self.move_to(self.observe_q(ctrl.read_joints()), speed))
 
     def lift_over_bins(self, plan: PickPlan, top: float) -> JointTrajectory:
-        """The lift off the table, straight up to TCP height ``top`` [m] (:func:`placing.carry_height`) when
-        that is above the planned lift point (the carry that follows may pass over other bins); the planned
-        lift where it cannot reach."""
-        if top <= plan.T_above[2, 3]:
-            return plan.lift
+        """The lift off the table with the part held, straight up to TCP height ``top`` [m]
+        (:func:`placing.carry_height`) or to the planned lift point if that is higher (the carry that follows
+        may pass over other bins), leaving its top at ``lift_exit_speed`` so that the carry takes over
+        without a stop; the planned lift (which stops at its top) where the line cannot be reached."""
         T_high = plan.T_grasp.copy()
-        T_high[2, 3] = top
+        T_high[2, 3] = max(top, plan.T_above[2, 3])
         lim, cfg = self.controller.limits, self.config
         try:
             return plan_cartesian_line(
@@ -152,9 +189,11 @@ class CellArm:
                 plan.descend.end,
                 lim.qd_max,
                 lim.qdd_max,
-                speed=cfg.speed,
+                speed=cfg.holding_speed,
                 tcp_speed=cfg.tcp_speed,
+                tcp_accel=cfg.tcp_accel,
                 dt=lim.command_period,
+                v_end=cfg.lift_exit_speed,
             )
         except UnreachableError:
             return plan.lift
@@ -228,3 +267,21 @@ def plan_joint_move_to(controller: Controller, q_goal: np.ndarray, speed: float)
     return plan_joint_move(
         controller.read_joints(), q_goal, lim.qd_max, lim.qdd_max, speed=speed, dt=lim.command_period
     )
+
+
+def clear_time(layout: CellLayout, trajectory: JointTrajectory) -> float | None:
+    """Time [s into ``trajectory``] from which the TCP stays out of the camera's view of the table
+    (:meth:`CellLayout.camera_clear`) to the end; None if it ends in view."""
+    clear = np.array([layout.camera_clear(p) for p in tcp_positions(trajectory.positions)])
+    if not clear[-1]:
+        return None
+    first = 0 if clear.all() else len(clear) - int(np.argmin(clear[::-1]))
+    return float(trajectory.times[first])
+
+
+def check_time(layout: CellLayout, carry: JointTrajectory, perception_time: float) -> float | None:
+    """When [s into ``carry``] to take the frame that checks which part is held: as the arm leaves the
+    camera's view (:func:`clear_time`), if the detections are then ready (``perception_time`` [s] later)
+    before the carry ends; None if not (the arm has to stop over the place for them)."""
+    t = clear_time(layout, carry)
+    return t if t is not None and t + perception_time <= carry.duration else None

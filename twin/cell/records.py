@@ -4,6 +4,7 @@ watch it. Decisions and measurements only: no ground truth ever gets into a reco
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -15,6 +16,39 @@ from twin.control.controller import Controller
 
 #: Outcomes of one pick attempt.
 PLACED, SET_ASIDE, MISSED, DROPPED = "placed", "set_aside", "missed", "dropped"
+#: Phases of the cell's time (:class:`PhaseTimer`): waiting for a frame's detections, the approach and
+#: descent onto the part, closing and checking the grip, lifting and carrying, going down over the place,
+#: releasing and rising, moving to the observe pose, and backing off after a failure.
+PHASES = ("perception", "approach", "grasp", "carry", "place", "observe", "recovery")
+
+
+class PhaseTimer:
+    """Splits the cell's clock into phases (:data:`PHASES`): :meth:`enter` ends the running phase and starts
+    the next; :meth:`take` hands over the time per phase [s] gathered since the last take.
+
+    Args:
+        clock: The controller's clock [s].
+    """
+
+    def __init__(self, clock: Callable[[], float]):
+        self.clock = clock
+        self.phase: str | None = None
+        self.since = clock()
+        self.times: dict[str, float] = {}
+
+    def enter(self, phase: str, at: float | None = None) -> None:
+        """End the running phase at clock time ``at`` [s] (default now; never before its start) and start ``phase``."""
+        now = self.clock() if at is None else max(at, self.since)
+        if self.phase is not None:
+            self.times[self.phase] = self.times.get(self.phase, 0.0) + now - self.since
+        self.phase, self.since = phase, now
+
+    def take(self) -> dict[str, float]:
+        """Time per phase [s] since the last take (the running phase up to now, and it goes on)."""
+        if self.phase is not None:
+            self.enter(self.phase)
+        times, self.times = self.times, {}
+        return times
 
 
 @dataclass
@@ -38,6 +72,8 @@ class PickRecord:
         held_class: When the check over the bin found another part in the gripper than planned: its class
             (None: unknown, so it was set aside). None as well when the check agreed.
         note: What the check over the bin found.
+        phases: Cell time [s] per phase (:data:`PHASES`) from the end of the previous attempt to the end of
+            this one: the wait for the frame it was chosen in, and its motions.
     """
 
     index: int
@@ -54,6 +90,7 @@ class PickRecord:
     set_aside_to: np.ndarray | None = None
     held_class: str | None = None
     note: str = ""
+    phases: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {
@@ -73,6 +110,7 @@ class PickRecord:
             "set_aside_to_mm": None
             if self.set_aside_to is None
             else [round(float(v) * 1000, 1) for v in self.set_aside_to],
+            "phases_s": _phase_dict(self.phases),
         }
 
 
@@ -89,6 +127,10 @@ class EpisodeRecord:
         sim_time: Backend clock time [s] of the whole episode.
         wall_time: Wall-clock time [s] of the whole episode.
         error: The error that ended it, if one did.
+        phases: Cell time [s] per phase over the whole episode (the attempts' and what came after the last).
+        perception_wall: Wall-clock time [s] of each frame's detection and localisation on this computer.
+        perception_time: The time [s] the loop allowed on the cell's clock for each frame's detections when
+            that clock stands still while the host computes (the synchronous simulation), else 0.
     """
 
     picks: list[PickRecord] = field(default_factory=list)
@@ -99,6 +141,9 @@ class EpisodeRecord:
     sim_time: float = 0.0
     wall_time: float = 0.0
     error: str | None = None
+    phases: dict[str, float] = field(default_factory=dict)
+    perception_wall: list[float] = field(default_factory=list)
+    perception_time: float = 0.0
 
     @property
     def placed(self) -> int:
@@ -116,6 +161,9 @@ class EpisodeRecord:
             "sim_time_s": round(self.sim_time, 3),
             "wall_time_s": round(self.wall_time, 3),
             "error": self.error,
+            "phases_s": _phase_dict(self.phases),
+            "perception_wall_s": [round(w, 4) for w in self.perception_wall],
+            "perception_time_s": self.perception_time,
         }
 
 
@@ -137,6 +185,11 @@ class EpisodeObserver:
 
     def on_end(self, record: EpisodeRecord) -> None:
         """The episode ended (also after an error)."""
+
+
+def _phase_dict(times: dict[str, float]) -> dict[str, float]:
+    """Phase times [s] in the order of :data:`PHASES`, rounded to the millisecond."""
+    return {k: round(times[k], 3) for k in PHASES if k in times}
 
 
 def left_entry(view: PartView, why: str) -> dict:

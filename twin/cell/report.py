@@ -10,17 +10,24 @@ Definitions (per episode, summed over episodes):
 - picks per minute = placed parts per minute of the backend's clock (simulated time);
   real-time factor = backend time / wall time of the whole loop (rendering and detection included).
 - Failure causes: each failed attempt by outcome and stage, parts left by reason.
+- Timeline: cell time per phase (perception wait, approach, grasp, carry, place, observe, recovery) and
+  each phase's share; a clean pick is one placed at the first try of its part without a re-route (the
+  median of their cell times is the cycle time of the motions themselves).
+- Perception: the time allowed per frame on a clock that stands while the host computes, beside the
+  wall time the detections took here (median, maximum).
+- Per class (with truth): each true class's parts, sorted rate and where the others ended.
 """
 
 from __future__ import annotations
 
 import re
+import statistics
 from collections import Counter
 from pathlib import Path
 
 from twin.camera import Frame
 from twin.cell.perception import PartView
-from twin.cell.records import MISSED, PLACED, SET_ASIDE, EpisodeObserver, EpisodeRecord
+from twin.cell.records import MISSED, PHASES, PLACED, SET_ASIDE, EpisodeObserver, EpisodeRecord
 from twin.cell.truth import DetectionCounts, EpisodeTruth
 
 
@@ -89,6 +96,7 @@ def summarise(records: list[EpisodeRecord], truths: list[EpisodeTruth] | None = 
         "left_on_table_by_reason": dict(left.most_common()),
         "stop_reasons": dict(Counter(_reason(r.stop_reason) for r in records).most_common()),
         "errors": [r.error for r in records if r.error],
+        "timeline": _timeline(records),
     }
     if truths:
         parts = sum(len(t.classes) for t in truths)
@@ -115,6 +123,53 @@ def summarise(records: list[EpisodeRecord], truths: list[EpisodeTruth] | None = 
             "left_on_table": sum(t.final.count("table") for t in truths),
             "lost_on_floor": sum(t.final.count("floor") for t in truths),
             "detection": {k: v.to_dict() for k, v in det.items()},
+            "per_class": _per_class(truths),
+        }
+    return out
+
+
+def _timeline(records: list[EpisodeRecord]) -> dict:
+    """Cell time per phase and its share, the clean picks' cycle time, and perception time."""
+    totals = {k: sum(r.phases.get(k, 0.0) for r in records) for k in PHASES}
+    total = sum(totals.values())
+    clean = [
+        p.sim_time
+        for r in records
+        for i, p in enumerate(r.picks)
+        if p.outcome == PLACED and p.held_class is None and not _tried_before(r, i)
+    ]
+    walls = [w for r in records for w in r.perception_wall]
+    allowed = sorted({r.perception_time for r in records})
+    return {
+        "phases_s": {k: round(v, 2) for k, v in totals.items() if v > 0},
+        "phase_share": {k: round(v / total, 4) for k, v in totals.items() if v > 0} if total > 0 else {},
+        "clean_picks": len(clean),
+        "clean_pick_cycle_median_s": round(statistics.median(clean), 3) if clean else None,
+        "perception_allowed_s": allowed[0] if len(allowed) == 1 else allowed,
+        "perception_wall_median_s": round(statistics.median(walls), 4) if walls else None,
+        "perception_wall_max_s": round(max(walls), 4) if walls else None,
+    }
+
+
+def _tried_before(record: EpisodeRecord, i: int) -> bool:
+    """Whether an attempt before ``record.picks[i]`` failed or set aside a part at the same spot (3 cm)."""
+    here = record.picks[i].position
+    return any(
+        p.outcome != PLACED and float(((p.position - here)[:2] ** 2).sum()) ** 0.5 < 0.03 for p in record.picks[:i]
+    )
+
+
+def _per_class(truths: list[EpisodeTruth]) -> dict:
+    """Per true class: parts, how many ended in their bin, the sorted rate, and where the others ended."""
+    out = {}
+    for cls in sorted({c for t in truths for c in t.classes}):
+        ends = Counter(f for t in truths for c, f in zip(t.classes, t.final, strict=True) if c == cls)
+        parts = sum(ends.values())
+        out[cls] = {
+            "parts": parts,
+            "sorted": ends[cls],
+            "sorted_rate": round(ends[cls] / max(parts, 1), 4),
+            "elsewhere": {k: v for k, v in ends.most_common() if k != cls},
         }
     return out
 
@@ -134,6 +189,13 @@ def format_summary(summary: dict) -> str:
         f"  {s['picks_per_minute_sim']:.1f} picks per minute of cell time; {s['cycle_time_sim_s']:.1f} s per part "
         f"({s['cycle_time_wall_s']:.2f} s wall), real-time factor {s['real_time_factor']:.1f}",
     ]
+    tl = s.get("timeline", {})
+    if tl.get("phase_share"):
+        lines.append(
+            "  cell time: "
+            + ", ".join(f"{k} {v * 100:.0f} %" for k, v in tl["phase_share"].items())
+            + (f"; clean pick {tl['clean_pick_cycle_median_s']:.2f} s (median)" if tl["clean_picks"] else "")
+        )
     if s["failures"]:
         lines.append("  failed attempts: " + ", ".join(f"{k} x{v}" for k, v in s["failures"].items()))
     if s["left_on_table_by_reason"]:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import inspect
 import threading
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -38,6 +39,9 @@ from twin.control.kinematics import tcp_pose
 from twin.control.safety import MotionLimits
 from twin.control.trajectory import JointTrajectory, plan_joint_move
 from twin.errors import ConfigError, MotionError, NotConnectedError, SafetyLimitError
+
+#: How often the default :meth:`Controller.wait_until_clock` reads the clock [s of wall time].
+CLOCK_POLL_PERIOD = 0.005
 
 if TYPE_CHECKING:
     from twin.sim.cell import SimCell
@@ -230,6 +234,18 @@ class Controller(ABC):
         """Faults the backend reports right now (empty when healthy). Override on hardware."""
         return ()
 
+    def _wait_until_clock(self, t: float) -> None:
+        """Return once the backend's clock reads ``t`` [s] (default: poll it; the arm goes on meanwhile)."""
+        while (left := t - self._clock()) > 0:
+            time.sleep(min(left, CLOCK_POLL_PERIOD))
+
+    @property
+    def clock_stands_while_idle(self) -> bool:
+        """Whether the backend's clock stands still between calls (the synchronous simulation: simulated time
+        passes only inside the waits), so that time the host spends computing does not show on it by
+        itself. False for every backend with a clock of its own (hardware, emulated cabinets, real time)."""
+        return False
+
     # ---- connection ---------------------------------------------------------------------------
 
     @property
@@ -370,6 +386,17 @@ class Controller(ABC):
         except SafetyLimitError as exc:
             raise self._refuse(exc) from None
         return bool(self._wait_until_reached(timeout, tolerance))
+
+    def wait_until_clock(self, t: float) -> None:
+        """Let the backend's clock reach ``t`` [s] while the current motion (if any) goes on; returns at once
+        when it already has. How a loop waits for a point of a running trajectory (take a frame as the arm
+        leaves the camera's view) or for a result computed meanwhile."""
+        self._require_connected("wait_until_clock")
+        try:
+            t = safety._as_float(t, "clock time [s]", (0.0, np.inf))
+        except SafetyLimitError as exc:
+            raise self._refuse(exc) from None
+        self._wait_until_clock(t)
 
     def stop(self) -> None:
         """Abandon the current motion and brake to rest (within ``limits.stop_time`` of deceleration)."""

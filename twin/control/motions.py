@@ -28,7 +28,7 @@ class PickPlan:
     """The three arm segments of a pick.
 
     Attributes:
-        approach: Joint-space move from the start to ``T_above``.
+        approach: Joint-space move from the start to ``T_above``, arriving at the descent's first velocity.
         descend: Straight TCP line from ``T_above`` down to ``T_grasp``.
         lift: Straight TCP line from ``T_grasp`` back up to ``T_above``.
         T_grasp: TCP pose at the grasp (4x4).
@@ -64,6 +64,9 @@ def plan_pick(
     clearance: float = 0.10,
     speed: float = 1.0,
     tcp_speed: float = 0.25,
+    tcp_accel: float = 1.0,
+    entry_speed: float = 0.0,
+    v_start: npt.ArrayLike | None = None,
 ) -> PickPlan:
     """Plan approach, descend and lift for a grasp at ``T_grasp`` (4x4), starting at joints ``q_start`` (6,) [rad].
 
@@ -73,6 +76,11 @@ def plan_pick(
         clearance: Height [m] of the approach point above the grasp (along base z).
         speed: Fraction (0, 1] of the joint limits.
         tcp_speed: TCP speed limit on the straight segments [m/s].
+        tcp_accel: TCP acceleration limit on the straight segments [m/s^2].
+        entry_speed: TCP speed [m/s] at which the approach hands over to the descent (0: the arm stops
+            above the grasp); ``approach.then(descend)`` is then one motion without a stop.
+        v_start: Joint velocities (6,) [rad/s] the approach starts with (the end of a segment it follows
+            without a stop; default at rest).
 
     Raises:
         UnreachableError: The grasp, the approach point or the line between them is unreachable.
@@ -82,9 +90,20 @@ def plan_pick(
     T_above = T_grasp.copy()
     T_above[2, 3] += clearance
     above = solve_or_raise(ik, T_above, q0, "approach")
-    approach = plan_joint_move(q0, above.q, limits.qd_max, limits.qdd_max, speed=speed, dt=limits.command_period)
-    line = {"speed": speed, "tcp_speed": tcp_speed, "dt": limits.command_period}
-    descend = plan_cartesian_line(ik, T_above, T_grasp, above.q, limits.qd_max, limits.qdd_max, **line)
+    line = {"speed": speed, "tcp_speed": tcp_speed, "tcp_accel": tcp_accel, "dt": limits.command_period}
+    descend = plan_cartesian_line(
+        ik, T_above, T_grasp, above.q, limits.qd_max, limits.qdd_max, v_start=entry_speed, **line
+    )
+    approach = plan_joint_move(
+        q0,
+        above.q,
+        limits.qd_max,
+        limits.qdd_max,
+        speed=speed,
+        dt=limits.command_period,
+        v_start=v_start,
+        v_goal=descend.velocities[0],
+    )
     lift = plan_cartesian_line(ik, T_grasp, T_above, descend.end, limits.qd_max, limits.qdd_max, **line)
     return PickPlan(approach, descend, lift, T_grasp, T_above)
 

@@ -282,6 +282,19 @@ class SimController(Controller):
         with self._lock:
             self._step(self._steps(seconds))
 
+    @property
+    def clock_stands_while_idle(self) -> bool:
+        return not self.realtime
+
+    def _wait_until_clock(self, t: float) -> None:
+        if self.realtime:
+            super()._wait_until_clock(t)
+            return
+        with self._lock:
+            left = t - float(self._sim.data.time)
+            if left > 0:  # whole physics steps, the clock at or just past t
+                self._step(int(np.ceil(left / self._sim.model.opt.timestep - 1e-9)))
+
     def _reached(self, tolerance: float) -> bool:
         return (
             self._traj is None and np.abs(self._sim.arm_qpos - self._hold).max() < tolerance and self._servos.at_rest()

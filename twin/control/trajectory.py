@@ -1,16 +1,21 @@
-"""Joint trajectories with velocity and acceleration limits.
+"""Joint trajectories with velocity, acceleration and jerk limits, timed by ruckig.
 
 Two kinds of segment, both sampled into joint waypoints on a fixed time grid:
 
-- joint-space moves: a straight line in joint space with a trapezoidal speed profile whose peak
-  speed and acceleration are the largest every joint allows (time-optimal for that path under
-  per-joint box limits, all joints arriving together);
+- joint-space moves: time-optimal, jerk-limited and synchronised over all joints (ruckig); from rest to
+  rest a straight line in joint space (phase synchronisation), and between given boundary velocities
+  (a move that hands over to the next segment without stopping) a time-synchronised curve;
 - straight-line Cartesian moves (approach, descend, lift): the TCP follows a line (orientation
-  slerped) solved by IK at dense points, splined in the path parameter s, and timed by a trapezoid
-  in s bounded by the joint limits along the whole path (the curvature term q''(s) s_dot^2 included)
-  and by an optional TCP speed limit.
+  slerped) solved by IK at dense points, splined in the path parameter s, and timed along s by a
+  one-dimensional ruckig profile bounded by the joint limits along the whole path (the curvature term
+  q''(s) s_dot^2 included) and by TCP speed and acceleration limits; it may start and end moving.
+
+Segments whose boundary velocities match join into one motion (:meth:`JointTrajectory.then`): that is how
+the cell blends approach -> descent and lift -> carry instead of stopping in between.
 
 Every sample carries position, velocity and acceleration, so a backend can feed velocity forward.
+:class:`Trapezoid` (rest-to-rest, acceleration-limited) remains as the profile the emulated cabinet's own
+firmware moves with.
 """
 
 from __future__ import annotations
@@ -20,10 +25,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from ruckig import InputParameter, Result, Ruckig, RuckigError, Synchronization, Trajectory
 from scipy.interpolate import CubicSpline
 
 from twin.errors import ConfigError, UnreachableError
 from twin.geometry import rotation_angle
+
+#: Jerk limit per unit of acceleration limit [1/s]: each acceleration ramp of a full-speed move lasts
+#: 1 / JERK_PER_ACCEL = 40 ms (UR publishes no jerk limit; the ramps cost about 3 % over an unlimited
+#: jerk and spare the servos and a held part the step in force).
+JERK_PER_ACCEL = 25.0
 
 
 @dataclass(frozen=True)
@@ -167,6 +178,64 @@ def _time_grid(duration: float, dt: float) -> np.ndarray:
     return np.arange(n + 1) * dt
 
 
+def ruckig_profile(
+    p_start: npt.ArrayLike,
+    p_goal: npt.ArrayLike,
+    v_max: npt.ArrayLike,
+    a_max: npt.ArrayLike,
+    j_max: npt.ArrayLike,
+    *,
+    v_start: npt.ArrayLike | None = None,
+    v_goal: npt.ArrayLike | None = None,
+    dt: float = 0.008,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Time-optimal jerk-limited motion of n coordinates from ``p_start`` to ``p_goal`` (n,), sampled every ``dt``.
+
+    All coordinates arrive together: in phase (a straight line) when they start and end at rest, time
+    synchronised otherwise. Starts at velocity ``v_start`` and ends at ``v_goal`` (default 0), both with
+    zero acceleration.
+
+    Returns:
+        (times (N,) [s], positions, velocities, accelerations (N, n)). Times are multiples of ``dt``; a
+        profile that ends at rest holds its end on the grid point at or just after its duration, one that
+        ends moving has its last sample exactly at the duration (where the next segment takes over).
+
+    Raises:
+        UnreachableError: ruckig finds no profile (a boundary velocity above ``v_max``).
+    """
+    p0, p1 = np.atleast_1d(np.asarray(p_start, dtype=float)), np.atleast_1d(np.asarray(p_goal, dtype=float))
+    n = len(p0)
+    v0 = np.zeros(n) if v_start is None else np.atleast_1d(np.asarray(v_start, dtype=float))
+    v1 = np.zeros(n) if v_goal is None else np.atleast_1d(np.asarray(v_goal, dtype=float))
+    inp = InputParameter(n)
+    inp.current_position, inp.current_velocity = p0.tolist(), v0.tolist()
+    inp.target_position, inp.target_velocity = p1.tolist(), v1.tolist()
+    inp.max_velocity = np.broadcast_to(np.asarray(v_max, dtype=float), (n,)).tolist()
+    inp.max_acceleration = np.broadcast_to(np.asarray(a_max, dtype=float), (n,)).tolist()
+    inp.max_jerk = np.broadcast_to(np.asarray(j_max, dtype=float), (n,)).tolist()
+    inp.synchronization = Synchronization.Phase  # ruckig falls back to time synchronisation where needed
+    profile = Trajectory(n)
+    try:
+        result = Ruckig(n).calculate(inp, profile)
+    except RuckigError as exc:  # input out of the limits (a boundary velocity above v_max)
+        raise UnreachableError(f"no time-optimal profile between the boundary states: {exc}") from None
+    if result not in (Result.Working, Result.Finished):
+        raise UnreachableError(f"no time-optimal profile between the boundary states ({result.name})")
+    duration = float(profile.duration)
+    ends_moving = bool(np.any(v1 != 0.0))
+    if ends_moving:
+        t = np.arange(int(np.floor(duration / dt - 1e-9)) + 1) * dt
+        t = np.append(t[t < duration - 1e-9], duration) if duration > 0 else np.zeros(1)
+    else:
+        t = _time_grid(duration, dt)
+    samples = [profile.at_time(min(float(ti), duration)) for ti in t]
+    pos, vel, acc = (np.array([smp[k] for smp in samples], dtype=float).reshape(len(t), n) for k in range(3))
+    end = t >= duration - 1e-9  # exactly at the goal state from the duration on (at rest, or handing over)
+    pos[end], vel[end], acc[end] = p1, v1, 0.0
+    pos[0], vel[0] = p0, v0
+    return t, pos, vel, acc
+
+
 def plan_joint_move(
     q_start: npt.ArrayLike,
     q_goal: npt.ArrayLike,
@@ -175,29 +244,36 @@ def plan_joint_move(
     *,
     speed: float = 1.0,
     dt: float = 0.008,
+    qddd_max: npt.ArrayLike | None = None,
+    v_start: npt.ArrayLike | None = None,
+    v_goal: npt.ArrayLike | None = None,
 ) -> JointTrajectory:
-    """Straight joint-space line from ``q_start`` to ``q_goal`` (6,) [rad], all joints arriving together.
+    """Time-optimal joint-space move from ``q_start`` to ``q_goal`` (6,) [rad], all joints arriving together.
+
+    From rest to rest the joints move along the straight line in joint space; with a boundary velocity
+    (``v_start`` or ``v_goal``, (6,) [rad/s]) the move joins the segment before or after it without a
+    stop, on a time-synchronised curve (ruckig, :func:`ruckig_profile`).
 
     Args:
         qd_max: Joint speed limits (6,) [rad/s].
         qdd_max: Joint acceleration limits (6,) [rad/s^2].
-        speed: Fraction (0, 1] of the speed limits; accelerations scale with its square, so a slower
-            move is the same path stretched in time.
+        speed: Fraction (0, 1] of the speed limits; accelerations scale with its square and jerks with
+            its cube, so a slower rest-to-rest move is the same path stretched in time.
         dt: Sample period [s].
+        qddd_max: Joint jerk limits (6,) [rad/s^3] (default ``JERK_PER_ACCEL * qdd_max``).
+        v_start, v_goal: Joint velocities (6,) [rad/s] at the start and the end (default at rest).
     """
     q0, q1 = np.asarray(q_start, dtype=float), np.asarray(q_goal, dtype=float)
-    delta = q1 - q0
-    moving = np.abs(delta) > 1e-12
-    if not moving.any():
+    at_rest = (v_start is None or not np.any(v_start)) and (v_goal is None or not np.any(v_goal))
+    if at_rest and not (np.abs(q1 - q0) > 1e-12).any():
         return stationary(q0)
-    span = np.abs(delta[moving])
-    # s in [0, 1]: joint j moves delta_j * s, so s_dot <= qd_max_j / |delta_j| for every j.
-    v_s = float(np.min(np.asarray(qd_max, dtype=float)[moving] / span)) * speed
-    a_s = float(np.min(np.asarray(qdd_max, dtype=float)[moving] / span)) * speed**2
-    profile = Trapezoid.plan(1.0, v_s, a_s)
-    t = _time_grid(profile.duration, dt)
-    s, sd, sdd = profile.evaluate(t)
-    return JointTrajectory(t, q0 + np.outer(s, delta), np.outer(sd, delta), np.outer(sdd, delta))
+    qdd = np.asarray(qdd_max, dtype=float)
+    jerk = JERK_PER_ACCEL * qdd if qddd_max is None else np.asarray(qddd_max, dtype=float)
+    vmax = np.asarray(qd_max, dtype=float) * speed
+    t, pos, vel, acc = ruckig_profile(
+        q0, q1, vmax, qdd * speed**2, jerk * speed**3, v_start=v_start, v_goal=v_goal, dt=dt
+    )
+    return JointTrajectory(t, pos, vel, acc)
 
 
 def stop_profile(q: npt.ArrayLike, qd: npt.ArrayLike, qdd_max: npt.ArrayLike, *, dt: float = 0.008) -> JointTrajectory:
@@ -251,8 +327,14 @@ def plan_cartesian_line(
     spacing: float = 0.005,
     dt: float = 0.008,
     max_joint_jump: float = 0.15,
+    v_start: float = 0.0,
+    v_end: float = 0.0,
 ) -> JointTrajectory:
-    """Straight TCP line from ``T_start`` to ``T_goal`` (4x4), rest to rest, starting at joints ``q_start``.
+    """Straight TCP line from ``T_start`` to ``T_goal`` (4x4), starting at joints ``q_start``.
+
+    From rest to rest unless ``v_start`` / ``v_end`` (TCP speeds along the line [m/s], capped at what the
+    limits allow) hand over from or to a neighbouring segment: plan that segment from this one's first or
+    last velocity sample (:func:`plan_joint_move` with ``v_goal`` / ``v_start``).
 
     Args:
         ik: An :class:`twin.control.ik.ArmIK` that solves the points along the line.
@@ -266,6 +348,7 @@ def plan_cartesian_line(
         dt: Sample period [s].
         max_joint_jump: Largest joint change [rad] allowed between neighbouring IK points; more means a
             branch flip or a singularity on the way.
+        v_start, v_end: TCP speed [m/s] along the line at its start and its end (0: at rest).
 
     Raises:
         UnreachableError: A point on the line has no IK solution near its neighbour.
@@ -301,9 +384,13 @@ def plan_cartesian_line(
     v_s = min(float(np.min(vmax / np.maximum(qp.max(axis=0), 1e-12))), tcp_speed * speed / scale)
     v_s = min(v_s, float(np.sqrt(np.min(0.5 * amax / np.maximum(qpp.max(axis=0), 1e-12)))))
     a_s = min(float(np.min(0.5 * amax / np.maximum(qp.max(axis=0), 1e-12))), tcp_accel * speed**2 / scale)
-    profile = Trapezoid.plan(1.0, v_s, a_s)
-    t = _time_grid(profile.duration, dt)
-    s, sd, sdd = profile.evaluate(t)
+    if min(v_start, v_end) < 0:
+        raise ConfigError(f"line boundary speeds must be >= 0 [m/s], got {v_start} and {v_end}")
+    s_rest = [min(v_start / scale, v_s), min(v_end / scale, v_s)]
+    t, s2, sd2, sdd2 = ruckig_profile(
+        [0.0], [1.0], v_s, a_s, JERK_PER_ACCEL * a_s, v_start=s_rest[:1], v_goal=s_rest[1:], dt=dt
+    )
+    s, sd, sdd = np.clip(s2[:, 0], 0.0, 1.0), sd2[:, 0], sdd2[:, 0]
     q1d, q2d = d1(s), d2(s)
     traj = JointTrajectory(t, path(s), q1d * sd[:, None], q2d * (sd**2)[:, None] + q1d * sdd[:, None])
     # The spline's exact derivatives are bounded by the fine grid's; scale time if the grid missed a peak.

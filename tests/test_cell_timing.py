@@ -1,0 +1,99 @@
+"""The cell's timing without whole episodes: when the check frame is taken on a running carry, what the
+backend's clock does while the loop waits for it, and how the cell's time is split into phases."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from twin.cell.layout import sim_layout
+from twin.cell.motion import cell_ik, check_time, clear_time
+from twin.cell.records import PHASES, PhaseTimer
+from twin.control.ik import top_down_pose
+from twin.control.kinematics import tcp_positions
+from twin.control.safety import MotionLimits
+from twin.control.sim_backend import SimController
+from twin.control.trajectory import plan_cartesian_line, plan_joint_move
+from twin.errors import SafetyLimitError
+from twin.sim.cell import SimCell
+from twin.sim.robot_spec import READY_QPOS
+
+LIMITS = MotionLimits()
+
+
+@pytest.fixture(scope="module")
+def carry():
+    """A carry as the loop plans it: straight up off the table, handing over at 0.3 m/s to a joint move
+    that ends over the valve bin."""
+    layout, ik = sim_layout(), cell_ik()
+    T_grasp = top_down_pose([0.45, 0.05, 0.03])
+    q_grasp = ik.solve(T_grasp, READY_QPOS).q
+    T_top = top_down_pose([0.45, 0.05, 0.22])
+    lift = plan_cartesian_line(ik, T_grasp, T_top, q_grasp, LIMITS.qd_max, LIMITS.qdd_max, tcp_speed=0.5, v_end=0.3)
+    over_bin = np.array(layout.bins["valve"].centre) + [0.0, 0.0, 0.25]
+    q_bin = ik.solve(top_down_pose(over_bin), lift.end).q
+    return lift.then(plan_joint_move(lift.end, q_bin, LIMITS.qd_max, LIMITS.qdd_max, v_start=lift.velocities[-1]))
+
+
+def test_the_check_frame_is_taken_as_the_arm_leaves_the_cameras_view(carry) -> None:
+    layout = sim_layout()
+    t = clear_time(layout, carry)
+    assert t is not None and 0.0 < t < carry.duration
+    clear = [layout.camera_clear(p) for p in tcp_positions(carry.positions)]
+    k = int(np.searchsorted(carry.times, t))
+    assert all(clear[k:]) and not clear[k - 1]  # the first sample from which the view stays clear
+    # it is used while the arm moves only when the detections are ready before the carry ends
+    assert check_time(layout, carry, perception_time=0.25) == t
+    assert check_time(layout, carry, perception_time=carry.duration - t + 0.01) is None
+    # a motion that ends over the table never gives a clear view
+    back = plan_joint_move(carry.end, carry.start, LIMITS.qd_max, LIMITS.qdd_max)
+    assert clear_time(layout, back) is None and check_time(layout, back, 0.0) is None
+
+
+def test_waiting_for_the_clock_lets_a_running_motion_go_on_and_arrive(carry) -> None:
+    sim = SimCell.build([])
+    with SimController(sim=sim) as ctrl:
+        assert ctrl.clock_stands_while_idle
+        start = ctrl.read_joints()
+        approach = plan_joint_move(start, carry.start, LIMITS.qd_max, LIMITS.qdd_max)
+        ctrl.move_joints(approach)
+        assert ctrl.wait_until_reached(approach.duration + 2.0, tolerance=2e-3)
+        ctrl.move_joints(carry)
+        t0 = ctrl.status().time
+        ctrl.wait_until_clock(t0 + 0.5 * carry.duration)
+        # the clock is where it was asked to be, and the arm is on the plan there (the servos lag a little)
+        assert ctrl.status().time == pytest.approx(t0 + 0.5 * carry.duration, abs=0.003)
+        q_plan, *_ = carry.sample(0.5 * carry.duration)
+        assert ctrl.status().moving and np.abs(ctrl.read_joints() - q_plan).max() < 0.02
+        before = ctrl.status().time
+        ctrl.wait_until_clock(before - 1.0)  # a time already past: returns at once
+        assert ctrl.status().time == before
+        assert ctrl.wait_until_reached(carry.duration, tolerance=5e-3)
+        with pytest.raises(SafetyLimitError, match="clock time"):
+            ctrl.wait_until_clock(float("nan"))
+    with SimController(sim=SimCell.build([]), realtime=True, pace=50.0) as ctrl:
+        assert not ctrl.clock_stands_while_idle  # its clock runs by itself: host time shows on it
+        t0 = ctrl.status().time
+        ctrl.wait_until_clock(t0 + 0.5)
+        assert ctrl.status().time >= t0 + 0.5
+
+
+def test_phase_timer_splits_the_clock_into_phases() -> None:
+    now = [10.0]
+    timer = PhaseTimer(lambda: now[0])
+    timer.enter("perception")
+    now[0] = 10.25
+    timer.enter("approach")
+    now[0] = 11.5
+    timer.enter("carry")
+    now[0] = 13.0
+    timer.enter("place", at=12.0)  # the carry handed over to the descent at 12.0 s
+    now[0] = 14.0
+    first = timer.take()
+    assert first == pytest.approx({"perception": 0.25, "approach": 1.25, "carry": 0.5, "place": 2.0})
+    assert sum(first.values()) == pytest.approx(14.0 - 10.0)  # every second counted once
+    now[0] = 14.5
+    timer.enter("perception", at=13.0)  # never before the running phase started
+    now[0] = 15.0
+    assert timer.take() == pytest.approx({"place": 0.0, "perception": 1.0})
+    assert set(first) <= set(PHASES)
