@@ -1,4 +1,4 @@
-"""How often the shipped detector's class is wrong, per predicted class and score: the pick thresholds.
+"""How often the detector's class is wrong, per predicted class and score: the pick thresholds.
 
 One frame each of random development tables (seeds 200..499 by default, 6-12 parts, as the sorting
 benchmark lays them out; not the held-out seeds of bench_sort). Every detection with score >= 0.5 is
@@ -6,7 +6,10 @@ matched to the visible parts (>= 200 px) at IoU >= 0.5; for each predicted class
 of matched detections whose true class differs, also split into isolated boxes and boxes overlapped by
 another detection. twin.cell.episode.CLASS_PICK_CONFIDENCE comes from this table.
 
-Run: ``python benchmarks/bench_class_confidence.py [--first-seed 200] [--tables 300] [--no-record]``
+With ``--weights`` another checkpoint than the shipped one is measured (its pick thresholds go into a
+``twin run --cell-config`` file as ``class_confidence``).
+
+Run: ``python benchmarks/bench_class_confidence.py [--first-seed 200] [--tables 300] [--weights FILE] [--no-record]``
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from common import record  # noqa: E402
 THRESHOLDS = (0.6, 0.7, 0.75, 0.8, 0.85)
 
 
-def _tables(seeds: list[int]) -> list[tuple[str, str | None, float, float]]:
+def _tables(job: tuple[list[int], str | None]) -> list[tuple[str, str | None, float, float]]:
     """(predicted class, true class or None, score, overlap) of every detection >= 0.5 on these tables."""
     import numpy as np
     import torch
@@ -40,8 +43,9 @@ def _tables(seeds: list[int]) -> list[tuple[str, str | None, float, float]]:
     from twin.sim.camera import SimCamera
     from twin.sim.cell import SimCell
 
+    seeds, weights = job
     torch.set_num_threads(1)
-    detector = Detector.from_checkpoint(SHIPPED_WEIGHTS)
+    detector = Detector.from_checkpoint(weights or SHIPPED_WEIGHTS)
     rows = []
     for seed in seeds:
         classes = random_classes(seed)
@@ -70,12 +74,14 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=200)
     ap.add_argument("--tables", type=int, default=300)
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--weights", type=Path, help="detector checkpoint (default: the shipped YOLOv5s-I)")
     ap.add_argument("--no-record", action="store_true")
     args = ap.parse_args()
+    weights = str(args.weights) if args.weights else None
     seeds = list(range(args.first_seed, args.first_seed + args.tables))
     chunks = [seeds[i :: args.workers] for i in range(args.workers)]
     with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as pool:
-        rows = [r for part in pool.map(_tables, chunks) for r in part]
+        rows = [r for part in pool.map(_tables, [(c, weights) for c in chunks]) for r in part]
     table = {}
     for cls in sorted({r[0] for r in rows}):
         table[cls] = {}
@@ -97,6 +103,7 @@ def main() -> None:
     result = {
         "tables": args.tables,
         "seeds": [seeds[0], seeds[-1]],
+        "weights": weights or "shipped",
         "detections_matched": sum(r[1] is not None for r in rows),
         "per_class": table,
     }
@@ -105,7 +112,8 @@ def main() -> None:
         for cls in table
     )
     line = (
-        f"{args.tables} development tables (seeds {seeds[0]}..{seeds[-1]}), class errors of matched detections: {line}"
+        f"{args.tables} development tables (seeds {seeds[0]}..{seeds[-1]}), weights {weights or 'shipped'}, class "
+        f"errors of matched detections: {line}"
     )
     if args.no_record:
         import json

@@ -18,7 +18,7 @@ The summary adds the cell time per phase and the clean picks' median cycle time 
 perception time allowed on the simulated clock beside the measured wall time, and per class the sorted rate.
 
 Run: ``python benchmarks/bench_sort.py [--episodes 100] [--first-seed 10000] [--parts 6 12] [--workers 2]
-[--json FILE] [--no-record]``
+[--weights FILE] [--cell-config FILE] [--json FILE] [--no-record]``
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from common import record  # noqa: E402
 _detector = None
 
 
-def _init_worker(threads: int) -> None:
+def _init_worker(threads: int, weights: str | None) -> None:
     global _detector
     import torch
 
@@ -49,17 +49,19 @@ def _init_worker(threads: int) -> None:
     from twin.detect.infer import Detector
 
     torch.set_num_threads(threads)
-    _detector = Detector.from_checkpoint(SHIPPED_WEIGHTS)
+    _detector = Detector.from_checkpoint(weights or SHIPPED_WEIGHTS)
 
 
-def _episode(job: tuple[int, str, int, int]) -> dict:
+def _episode(job: tuple[int, str, int, int, dict]) -> dict:
+    from twin.cell.config import CellConfig
     from twin.cell.simulated import random_classes, run_sim_episode
 
-    seed, calibration, lo, hi = job
+    seed, calibration, lo, hi, settings = job
     t0 = time.perf_counter()
     try:
         classes = random_classes(seed, lo, hi)
-        ep = run_sim_episode(classes, seed=seed, detector=_detector, calibration=Path(calibration))
+        config = CellConfig.from_json(settings)
+        ep = run_sim_episode(classes, seed=seed, detector=_detector, calibration=Path(calibration), config=config)
     except Exception as exc:  # an episode that fails is a result too: count it, keep going
         return {"seed": seed, "crashed": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0}
     return {"seed": seed, "episode": ep, "wall_s": time.perf_counter() - t0}
@@ -71,15 +73,20 @@ def main() -> None:
     ap.add_argument("--first-seed", type=int, default=10000)
     ap.add_argument("--parts", type=int, nargs=2, default=(6, 12), metavar=("MIN", "MAX"), help="parts per table")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--weights", type=Path, help="detector checkpoint (default: the shipped YOLOv5s-I)")
+    ap.add_argument("--cell-config", type=Path, help="cell settings file (twin run --cell-config)")
     ap.add_argument("--json", type=Path, help="write every episode's record and truth here")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
     args = ap.parse_args()
 
     from twin.calib.simulated import calibrate_handeye_sim
     from twin.calib.store import save_calibration
+    from twin.cell.config import CellConfig
     from twin.cell.report import summarise
     from twin.fileio import write_json_atomic
 
+    settings = CellConfig.load(args.cell_config).to_json() if args.cell_config else {}
+    weights = str(args.weights) if args.weights else None
     with tempfile.TemporaryDirectory() as tmp:
         calibration = Path(tmp) / "calibration.json"
         cal, *_ = calibrate_handeye_sim(seed=0)
@@ -87,9 +94,9 @@ def main() -> None:
         seeds = range(args.first_seed, args.first_seed + args.episodes)
         t0 = time.perf_counter()
         ctx = mp.get_context("spawn")  # no EGL context across a fork
-        with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init_worker, initargs=(1,)) as pool:
+        with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init_worker, initargs=(1, weights)) as pool:
             results = []
-            for i, r in enumerate(pool.map(_episode, [(s, str(calibration), *args.parts) for s in seeds])):
+            for i, r in enumerate(pool.map(_episode, [(s, str(calibration), *args.parts, settings) for s in seeds])):
                 results.append(r)
                 ep = r.get("episode")
                 status = r.get("crashed") or (
@@ -108,6 +115,8 @@ def main() -> None:
     result = {
         "episodes": args.episodes,
         "parts_per_table": [lo, hi],
+        "weights": weights or "shipped",
+        "cell_config": str(args.cell_config) if args.cell_config else "defaults",
         "seeds": [args.first_seed, args.first_seed + args.episodes - 1],
         "workers": args.workers,
         "crashed": crashed,
@@ -132,6 +141,7 @@ def main() -> None:
     per_class = ", ".join(f"{c} {v['sorted_rate'] * 100:.1f} %" for c, v in t["per_class"].items())
     line = (
         f"{args.episodes} episodes (seeds {args.first_seed}..{args.first_seed + args.episodes - 1}, {lo}-{hi} parts, "
+        f"weights {weights or 'shipped'}, cell settings {result['cell_config']}, "
         f"{t['parts']} parts): {t['correct_bin']} in the right bin = sorted {t['sorted_rate'] * 100:.1f} %, "
         f"correct-bin rate {t['correct_bin_rate'] * 100:.2f} % ({t['mis_sorted']} mis-sorted, {t['left_on_table']} "
         f"left, {t['lost_on_floor']} on the floor); pick success {summary['pick_success_rate'] * 100:.1f} % of "

@@ -94,6 +94,10 @@ class CellConfig:
             lay, so it leaves its neighbours behind.
         spot_edge: Distance [m] a set-aside spot keeps from the pick region's edge.
         spot_cell: Cell size [m] of the free-spot search.
+        max_unhook_attempts: Times [count] the cell tries to put down a part caught on the gripper (seen from
+            the check pose) before it stops and asks for it to be removed.
+        unhook_height: TCP height [m] above the table to which the gripper goes down to put a caught part
+            down (the finger tips 5 cm above it: a hanging part lands).
         perception_time: Time [s] from a frame's capture until its detections are ready on the cell's computer,
             allowed on the clock of a backend that stands still while the host computes (the synchronous
             simulation; other clocks run on by themselves), and the time the loop plans with when it takes
@@ -156,6 +160,8 @@ class CellConfig:
     spot_leave: float = 0.03
     spot_edge: float = 0.08
     spot_cell: float = 0.005
+    max_unhook_attempts: int = 2
+    unhook_height: float = 0.06
     perception_time: float = 0.25
     # when a motion has arrived, is blocked, or failed
     blocked_after: float = 0.6
@@ -284,6 +290,8 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "spot_leave": _NOT_NEGATIVE,
     "spot_edge": _NOT_NEGATIVE,
     "spot_cell": _POSITIVE,
+    "max_unhook_attempts": _NOT_NEGATIVE,
+    "unhook_height": _POSITIVE,
     "perception_time": _NOT_NEGATIVE,
     "blocked_after": _POSITIVE,
     "motion_timeout": _POSITIVE,

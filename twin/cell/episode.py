@@ -35,6 +35,7 @@ import numpy as np
 
 from twin.camera import Camera, Frame
 from twin.cell import choice, placing
+from twin.cell.caught import is_caught
 from twin.cell.choice import SpotCounter
 from twin.cell.config import CellConfig
 from twin.cell.grasp import Grasp, GraspPlanner
@@ -202,7 +203,7 @@ class SortingCell:
                 for o in self.observers:
                     o.on_plan(pick)
                 t_sim = self.arm.clock()
-                self._pick_and_place(Attempt(rec, look, chosen), pick)
+                gripper_clear = self._pick_and_place(Attempt(rec, look, chosen), pick)
                 pick.sim_time = self.arm.clock() - t_sim
                 pick.wall_time = time.perf_counter() - t_frame
                 pick.phases = timer.take()
@@ -210,6 +211,9 @@ class SortingCell:
                 rec.picks.append(pick)
                 for o in self.observers:
                     o.on_pick(pick)
+                if not gripper_clear:
+                    rec.stop_reason = "a part is caught on the gripper and did not come off: remove it"
+                    break
                 if pick.outcome in (PLACED, SET_ASIDE):
                     failures = 0
                     if pick.outcome == SET_ASIDE:
@@ -321,15 +325,41 @@ class SortingCell:
 
     # ---- motion -------------------------------------------------------------------------------
 
-    def _pick_and_place(self, attempt: Attempt, pick: PickRecord) -> None:
+    def _pick_and_place(self, attempt: Attempt, pick: PickRecord) -> bool:
         """Pick, verify, place (or set aside); whatever happened, end with open fingers where the camera
-        sees the table: over a bin row already, or at the observe pose."""
+        sees the table: over a bin row already, or at the observe pose. Where the open fingers were over
+        the table (a failure, a set-aside), the gripper is checked for a caught part first
+        (:meth:`_gripper_clear`); False if one stays caught (the arm then waits over the table)."""
         self._pick_and_place_steps(attempt, pick)
         if self.controller.read_gripper() < self.config.min_held_opening:
             self.controller.open_gripper()
         if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
+            self._timer.enter("check")
+            if not self._gripper_clear(attempt.record):
+                return False
             self._timer.enter("observe")
             self.arm.move_to_observe()
+        return True
+
+    def _gripper_clear(self, rec: EpisodeRecord) -> bool:
+        """Look for a part caught on the open gripper from the check pose over the table
+        (:mod:`twin.cell.caught`); put one down on a free spot of the table (down, close, open, up) and
+        look again, up to ``max_unhook_attempts`` times. False if something is still caught."""
+        cfg, ctrl = self.config, self.controller
+        for tries in range(cfg.max_unhook_attempts + 1):
+            self.arm.run("check", self.arm.check_move(ctrl.read_joints()))
+            frame, t_capture = self._capture()
+            ctrl.wait_until_clock(t_capture + self._perception_allowance())
+            rec.gripper_checks += 1
+            points = self.perception.points(dataclasses.replace(frame, segmentation=None))
+            if not is_caught(points, ctrl.read_tcp_pose(), ctrl.read_gripper()):
+                return True
+            rec.caught += 1
+            spot = self._free_spot(frame)
+            if tries == cfg.max_unhook_attempts or spot is None:
+                return False
+            self.arm.put_down(spot)
+        return False
 
     def _pick_and_place_steps(self, attempt: Attempt, pick: PickRecord) -> None:
         cfg, ctrl, plan, timer = self.config, self.controller, attempt.chosen.plan, self._timer
@@ -460,9 +490,8 @@ class SortingCell:
         pick.outcome = SET_ASIDE if pick.set_aside_to is not None else PLACED
         ctrl.open_gripper(pick.grasp.opening if pick.set_aside_to is not None else None)
         self.arm.wait("release", may_block=True)
+        # (over the table, after a set-aside, the gripper is checked before the arm leaves: _pick_and_place)
         retreat = place.lift if arrived else self.arm.move_to(place.descend.start, cfg.blocked_retreat_speed)
-        if not self.layout.camera_clear(self.ik.forward(retreat.end)[:3, 3]):
-            retreat = retreat.then(self.arm.observe_move(retreat.end))  # on to where the camera sees the table
         # the next frame is taken as soon as the rising arm is out of the camera's view, and its detections
         # are found while it rises on
         clear_at = clear_time(self.layout, retreat)

@@ -70,6 +70,13 @@ class Bin:
 #: while the arm waits there cannot fall into a bin it was not meant for (at (0.22, -0.40, 0.30), above the
 #: screwdriver bin, half the held-out mis-sorts were such drops).
 OBSERVE_POSITION = (0.05, -0.40, 0.30)
+#: The simulated cell's gripper-check pose: TCP position [m] and tool yaw [rad] over the table where the
+#: camera sees the open fingers from the side, so that a part caught between or on them shows in the depth
+#: frame (twin.cell.caught). Chosen by rendering every part class wedged between the fingers, hanging
+#: under them and hooked on either finger, upright and turned a quarter turn: 59 of 60 show with >= 40
+#: points at this pose (tests/test_cell_caught.py re-renders them); the empty gripper shows none.
+CHECK_POSITION = (0.60, -0.20, 0.25)
+CHECK_YAW = 0.0
 
 
 @dataclass(frozen=True)
@@ -82,12 +89,17 @@ class CellLayout:
         bins: One bin per class, keyed by class name.
         observe_position: TCP position [m] (tool down) where the arm is out of the camera's view of the
             pick region; the cell captures its images there.
+        check_position: TCP position [m] (tool down, over the table) where the camera sees the open fingers
+            from the side: the cell looks there for a part caught on the gripper.
+        check_yaw: Tool yaw [rad] at ``check_position``.
     """
 
     pick_region: tuple[float, float, float, float]
     table_height: float
     bins: dict[str, Bin] = field(default_factory=dict)
     observe_position: tuple[float, float, float] = OBSERVE_POSITION
+    check_position: tuple[float, float, float] = CHECK_POSITION
+    check_yaw: float = CHECK_YAW
 
     def in_pick_region(self, xy: np.ndarray) -> bool:
         """Whether ``xy`` [m] is on the table inside the pick region and not over any bin."""
@@ -123,6 +135,8 @@ class CellLayout:
             "pick_region": list(self.pick_region),
             "table_height": self.table_height,
             "observe_position": list(self.observe_position),
+            "check_position": list(self.check_position),
+            "check_yaw": self.check_yaw,
             "bins": {
                 c: {"centre": list(b.centre), "half_size": list(b.half_size), "wall_height": b.wall_height}
                 for c, b in self.bins.items()
@@ -152,6 +166,8 @@ class CellLayout:
         observe = finite_numbers(
             data.get("observe_position", OBSERVE_POSITION), 3, f"{source}: observe_position [x, y, z]"
         )
+        check = finite_numbers(data.get("check_position", CHECK_POSITION), 3, f"{source}: check_position [x, y, z]")
+        check_yaw = finite_numbers([data.get("check_yaw", CHECK_YAW)], 1, f"{source}: check_yaw")[0]
         raw_bins = data["bins"]
         if not isinstance(raw_bins, dict) or not raw_bins:
             raise ConfigError(
@@ -171,7 +187,14 @@ class CellLayout:
             if min(half) <= 0 or wall <= 0:
                 raise ConfigError(f"{where}: half_size and wall_height must be > 0 m, got {list(half)} and {wall}")
             bins[c] = Bin(c, finite_numbers(b["centre"], 3, f"{where}: centre [x, y, z]"), half, wall)
-        return cls(pick_region=pick_region, table_height=table_height, bins=bins, observe_position=observe)
+        return cls(
+            pick_region=pick_region,
+            table_height=table_height,
+            bins=bins,
+            observe_position=observe,
+            check_position=check,
+            check_yaw=check_yaw,
+        )
 
     @classmethod
     def load(cls, path: Path) -> CellLayout:
@@ -186,7 +209,7 @@ class CellLayout:
 
 
 #: Keys of the layout JSON (:meth:`CellLayout.to_json`) and of each of its bins.
-LAYOUT_KEYS = ("pick_region", "table_height", "observe_position", "bins")
+LAYOUT_KEYS = ("pick_region", "table_height", "observe_position", "check_position", "check_yaw", "bins")
 BIN_KEYS = ("centre", "half_size", "wall_height")
 
 

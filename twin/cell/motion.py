@@ -235,6 +235,32 @@ class CellArm:
             return first.then(plan_joint_move(via, self.observe_q(via), lim.qd_max, lim.qdd_max, speed=speed, dt=dt))
         return direct
 
+    def check_move(self, q_from: np.ndarray) -> JointTrajectory:
+        """Joint move from ``q_from`` to the gripper-check pose over the table (``layout.check_position``
+        and ``check_yaw``: where the camera sees the open fingers from the side)."""
+        T = top_down_pose(self.layout.check_position, self.layout.check_yaw)
+        q = self.ik.nearest_equivalent(solve_or_raise(self.ik, T, q_from, "gripper check").q, q_from)
+        return plan_joint_move_to(self.controller, q, self.config.speed)
+
+    def put_down(self, spot: np.ndarray) -> None:
+        """Put a caught part down on the free ``spot`` [m] of the table: over it, straight down until the TCP
+        is ``unhook_height`` above the table (or the fingers meet something), close and open the fingers
+        (what is wedged between them is squeezed and let go), and straight back up."""
+        cfg, ctrl = self.config, self.controller
+        q = ctrl.read_joints()
+        T_now = ctrl.read_tcp_pose()
+        T_down = top_down_pose([spot[0], spot[1], self.layout.table_height + cfg.unhook_height], self.layout.check_yaw)
+        clearance = max(T_now[2, 3] - T_down[2, 3], cfg.approach_clearance)
+        plan = plan_pick(self.ik, q, T_down, ctrl.limits, clearance=clearance, speed=cfg.speed, tcp_speed=cfg.tcp_speed)
+        self.run("descend", plan.approach.then(plan.descend), may_block=True)
+        ctrl.close_gripper(cfg.grip_force)
+        self.wait("close", timeout=cfg.settle_time + cfg.close_margin, may_block=True)
+        ctrl.open_gripper()
+        self.wait("release", may_block=True)
+        lift = plan_joint_move_to(ctrl, plan.lift.end, cfg.back_off_speed)
+        if not self.run("lift", lift, may_block=True):
+            self.stop()
+
     def at_observe(self) -> bool:
         """Whether the arm is at the observe pose (within ``free_tolerance`` per joint)."""
         q = self.controller.read_joints()

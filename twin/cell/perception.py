@@ -134,12 +134,16 @@ class Perception:
         overlaps = box_overlaps(boxes)
         return [self._view(frame, d, float(o)) for d, o in zip(detections, overlaps, strict=True)]
 
+    def points(self, frame: Frame) -> np.ndarray:
+        """Base-frame points [m] (N, 3) of every depth pixel higher than FOREGROUND_HEIGHT above the table."""
+        rr, cc = np.nonzero(frame.depth > 0)
+        points = self.converter.to_base(np.c_[cc, rr], frame.depth[rr, cc])
+        return points[points[:, 2] - self.table_height > FOREGROUND_HEIGHT]
+
     def occupied_xy(self, frame: Frame) -> np.ndarray:
         """Base-frame (x, y) [m] (N, 2) of every depth pixel higher than FOREGROUND_HEIGHT above the table:
         where something lies (the free-spot search, :func:`twin.cell.placing.free_spot`)."""
-        rr, cc = np.nonzero(frame.depth > 0)
-        points = self.converter.to_base(np.c_[cc, rr], frame.depth[rr, cc])
-        return points[points[:, 2] - self.table_height > FOREGROUND_HEIGHT][:, :2]
+        return self.points(frame)[:, :2]
 
     def _view(self, frame: Frame, det: Detection, overlap: float) -> PartView:
         depth = frame.depth

@@ -18,8 +18,9 @@ from twin.control.controller import Controller
 PLACED, SET_ASIDE, MISSED, DROPPED = "placed", "set_aside", "missed", "dropped"
 #: Phases of the cell's time (:class:`PhaseTimer`): waiting for a frame's detections, the approach and
 #: descent onto the part, closing and checking the grip, lifting and carrying, going down over the place,
-#: releasing and rising, moving to the observe pose, and backing off after a failure.
-PHASES = ("perception", "approach", "grasp", "carry", "place", "observe", "recovery")
+#: releasing and rising, checking the open gripper for a caught part (and putting one down), moving to the
+#: observe pose, and backing off after a failure.
+PHASES = ("perception", "approach", "grasp", "carry", "place", "check", "observe", "recovery")
 
 
 class PhaseTimer:
@@ -129,6 +130,8 @@ class EpisodeRecord:
         error: The error that ended it, if one did.
         phases: Cell time [s] per phase over the whole episode (the attempts' and what came after the last).
         perception_wall: Wall-clock time [s] of each frame's detection and localisation on this computer.
+        gripper_checks: Frames taken at the check pose to look for a part caught on the gripper.
+        caught: Checks that found one.
         perception_time: The time [s] the loop allowed on the cell's clock for each frame's detections when
             that clock stands still while the host computes (the synchronous simulation), else 0.
     """
@@ -144,6 +147,8 @@ class EpisodeRecord:
     phases: dict[str, float] = field(default_factory=dict)
     perception_wall: list[float] = field(default_factory=list)
     perception_time: float = 0.0
+    gripper_checks: int = 0
+    caught: int = 0
 
     @property
     def placed(self) -> int:
@@ -164,6 +169,8 @@ class EpisodeRecord:
             "phases_s": _phase_dict(self.phases),
             "perception_wall_s": [round(w, 4) for w in self.perception_wall],
             "perception_time_s": self.perception_time,
+            "gripper_checks": self.gripper_checks,
+            "caught": self.caught,
         }
 
 

@@ -96,6 +96,8 @@ def summarise(records: list[EpisodeRecord], truths: list[EpisodeTruth] | None = 
         "left_on_table_by_reason": dict(left.most_common()),
         "stop_reasons": dict(Counter(_reason(r.stop_reason) for r in records).most_common()),
         "errors": [r.error for r in records if r.error],
+        "gripper_checks": sum(r.gripper_checks for r in records),
+        "caught_on_gripper": sum(r.caught for r in records),
         "timeline": _timeline(records),
     }
     if truths:
@@ -198,6 +200,8 @@ def format_summary(summary: dict) -> str:
         )
     if s["failures"]:
         lines.append("  failed attempts: " + ", ".join(f"{k} x{v}" for k, v in s["failures"].items()))
+    if s.get("caught_on_gripper"):
+        lines.append(f"  parts found caught on the gripper: {s['caught_on_gripper']} (of {s['gripper_checks']} checks)")
     if s["left_on_table_by_reason"]:
         lines.append("  left on the table: " + ", ".join(f"{k} x{v}" for k, v in s["left_on_table_by_reason"].items()))
     lines.append("  stopped: " + ", ".join(f"{k} x{v}" if v > 1 else k for k, v in s["stop_reasons"].items()))
