@@ -15,7 +15,7 @@ command
    every minute or so the best weights so far are exported to ``$OUT`` so a killed run still leaves some,
    and training stops after an epoch if the next one would overrun the deadline;
 4. evaluates the best weights on the test split at the inference size (640), and the shipped weights on
-   the same split at their own size (256) for comparison;
+   the same split at their own size (the checkpoint's) for comparison;
 5. writes at most 8 files to ``--out``: ``weights_fp16.pt`` (slim fp16 checkpoint with ``test_metrics``
    and ``provenance``: dataset command, seed and digest, recipe, epochs, minutes, device, torch version,
    git commit; ~14 MB, < 16 MB), ``figures.json`` (train images/s, plan, epochs, val curve, test P/R,
@@ -46,7 +46,7 @@ The digest is the ``combined`` one of the reference dataset made on the 2-core m
 --out /work/data/parts4068 --num 4068 --seed 0 --workers 2``; ``python benchmarks/accelerator_run.py
 digest /work/data/parts4068`` prints it). The wrapper stops Python with SIGINT at 590 s (``ACCEL_TIMEOUT``)
 so that the call always returns with the files. Without ``--init-weights`` it trains from scratch, as the
-paper does; with it, it warm-starts from the shipped 256-px model (recorded in the provenance).
+paper does; with it, it warm-starts from the shipped model (recorded in the provenance).
 
 Afterwards, here: the files are under the reply's files_at. Check the dataset against the reference
 (``python benchmarks/accelerator_run.py digest /work/data/parts4068 --compare FILES_AT/dataset_digest.json``)
@@ -54,10 +54,9 @@ and, before shipping, score both models on the reference test split made here (`
 /work/data/parts4068/data.yaml --split test --weights FILES_AT/weights_fp16.pt``, and without ``--weights``
 for the shipped one); ship with ``twin.detect.checkpoint.publish_weights(FILES_AT/weights_fp16.pt,
 "twin/detect/weights/yolov5s-i.pt", test_metrics, provenance)`` using the checkpoint's own provenance.
-publish_weights compares the mAP50-95 recorded in the two files, and those come from different test splits
-(the shipped model's 300 images of ``--num 1800``, this run's 678): decide on the same split
-(figures.json "shipped" is the shipped model on this run's split; 8 of those 678 images were in its
-training split) and pass the test metrics of that comparison.
+publish_weights compares the mAP50-95 recorded in the two files; the shipped model's (since 2026-12-15)
+come from the same 678 test images of ``--num 4068 --seed 0`` as this run's (figures.json "shipped" is the
+shipped model on this run's split), so the comparison holds when the dataset digest matches.
 
 CPU check (tests/test_accelerator_run.py): the same script on 12 images, a tiny model and seconds of
 training, e.g. ``python benchmarks/accelerator_run.py --out /tmp/o --work /tmp/w --num 12 --minutes 0.05

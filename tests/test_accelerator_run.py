@@ -14,6 +14,9 @@ from pathlib import Path
 import pytest
 import torch
 
+from twin.detect import SHIPPED_WEIGHTS
+from twin.detect.checkpoint import read_checkpoint
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "accelerator_run.py"
 
@@ -100,7 +103,8 @@ def test_figures_hold_throughput_val_curve_test_metrics_and_the_digest(run: dict
     for key in ("precision", "recall", "map50", "map50_95", "ap_small", "per_class"):
         assert key in test
     assert test["images"] == figures["plan"]["n_test"] > 0
-    assert "map50_95" in figures["shipped"] and figures["shipped"]["imgsz"] == 256
+    shipped_size = read_checkpoint(SHIPPED_WEIGHTS)["model_config"]["imgsz"]
+    assert "map50_95" in figures["shipped"] and figures["shipped"]["imgsz"] == shipped_size  # at its own size
     assert isinstance(figures["beats_shipped_on_this_test_split"], bool)
     digest = mod.dataset_digest(run["work"] / "data", threads=1)
     assert figures["dataset"]["digest"]["combined"] == digest["combined"]

@@ -13,7 +13,14 @@ from twin.calib.store import save_calibration
 from twin.cell.choice import SpotCounter
 from twin.cell.config import CellConfig
 from twin.cell.episode import SortingCell
-from twin.cell.grasp import GRASP_RULES, GraspPlanner, gripper_yaw
+from twin.cell.grasp import (
+    APPROACH_TIP_CLEARANCE,
+    GRASP_RULES,
+    TIP_BELOW_TCP,
+    GraspPlanner,
+    approach_clearance,
+    gripper_yaw,
+)
 from twin.cell.layout import CellLayout, sim_layout
 from twin.cell.motion import cell_ik
 from twin.cell.perception import CELL, HeightMap, Perception
@@ -79,6 +86,23 @@ def test_grasp_avoids_a_tall_neighbour_where_the_finger_would_land():
     g = GraspPlanner().plan(hm, "valve")
     assert g is not None
     assert abs(g.T_base_tcp[:2, 1][1]) > 0.9  # closes along y instead
+
+
+def test_the_descent_starts_above_a_tall_neighbour():
+    # the part alone: the descent starts the configured 8 cm above the grasp
+    alone = box_map()
+    g = GraspPlanner().plan(alone, "valve")
+    assert approach_clearance(alone, g, 0.08) == 0.08
+    # a 15 cm pile 3 cm beside it (clear of the fingers and the palm at the grasp, but within the
+    # gripper's reach of the approach point): the descent starts with the finger tips 2 cm above the pile
+    piled = box_map(size=(80, 80), extra=[((20, 40), (48, 52), 0.15)])
+    g = GraspPlanner().plan(piled, "valve")
+    assert g is not None
+    clearance = approach_clearance(piled, g, 0.08)
+    assert g.height + clearance - TIP_BELOW_TCP == pytest.approx(0.15 + APPROACH_TIP_CLEARANCE)
+    # a pile beyond the gripper's reach does not raise it
+    far = box_map(size=(80, 120), box=((20, 40), (25, 35)), extra=[((20, 40), (100, 110), 0.15)])
+    assert approach_clearance(far, GraspPlanner().plan(far, "valve"), 0.08) == 0.08
 
 
 def test_no_grasp_when_neighbours_hem_the_part_in():
@@ -436,7 +460,12 @@ def test_twin_demo_calibrates_sorts_and_reports(tmp_path, capsys):
         assert (out / name).stat().st_size > 0, name
     summary = json.loads((tmp_path / "d.json").read_text())
     assert summary["truth"]["sorted_rate"] == 1.0 and summary["calibration"]["method"] == "REFINED"
-    assert "first.png" in (out / "report.md").read_text()
+    report = (out / "report.md").read_text()
+    assert "first.png" in report
+    # the timeline: the summary's phase shares add up, and the report has each pick's phases
+    shares = summary["timeline"]["phase_share"]
+    assert {"approach", "grasp", "carry", "place"} <= set(shares) and sum(shares.values()) == pytest.approx(1, abs=1e-3)
+    assert "cell time:" in text and "| approach | grasp | carry | place |" in report
 
 
 def test_twin_run_bad_input_says_what_to_do(tmp_path, capsys, calibration):

@@ -6,15 +6,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from twin.cell.config import CellConfig
 from twin.cell.layout import sim_layout
-from twin.cell.motion import cell_ik, check_time, clear_time
+from twin.cell.motion import CellArm, cell_ik, check_time, clear_time
 from twin.cell.records import PHASES, PhaseTimer
+from twin.control.controller import ControllerStatus, SentMotion
 from twin.control.ik import top_down_pose
 from twin.control.kinematics import tcp_positions
 from twin.control.safety import MotionLimits
 from twin.control.sim_backend import SimController
 from twin.control.trajectory import plan_cartesian_line, plan_joint_move
-from twin.errors import SafetyLimitError
+from twin.errors import MotionError, SafetyLimitError
 from twin.sim.cell import SimCell
 from twin.sim.robot_spec import READY_QPOS
 
@@ -97,3 +99,41 @@ def test_phase_timer_splits_the_clock_into_phases() -> None:
     now[0] = 15.0
     assert timer.take() == pytest.approx({"place": 0.0, "perception": 1.0})
     assert set(first) <= set(PHASES)
+
+
+class SwingingArm:
+    """A controller stand-in whose arm ends every trajectory ``offset`` [rad] from its goal and never comes
+    to rest (a part hanging from the gripper swings it)."""
+
+    limits = LIMITS
+
+    def __init__(self, offset: float):
+        self.offset, self.t, self.sent = offset, 0.0, None
+
+    def move_joints(self, trajectory, *, speed=1.0):
+        self.sent = SentMotion(trajectory, speed)
+        return self.sent
+
+    def wait_until_reached(self, timeout, *, tolerance=1e-3):
+        self.t += timeout
+        return False
+
+    def status(self):
+        q = READY_QPOS if self.sent is None else self.sent.target + self.offset
+        return ControllerStatus("swinging", True, False, q, 0.09, self.t)
+
+
+def test_a_free_move_that_reaches_its_goal_but_keeps_swinging_counts_as_arrived_and_flags_it() -> None:
+    move = plan_joint_move(READY_QPOS, READY_QPOS + 0.2, LIMITS.qd_max, LIMITS.qdd_max)
+    config = CellConfig()
+    swinging = CellArm(SwingingArm(0.5 * config.free_tolerance), cell_ik(), sim_layout(), config, [], READY_QPOS)
+    assert swinging.run("retreat", move) and swinging.unsettled
+    # a descent that may meet resistance is blocked, not swinging
+    assert not CellArm(SwingingArm(0.0), cell_ik(), sim_layout(), config, [], READY_QPOS).run(
+        "descend", move, may_block=True
+    )
+    # an arm that is not at its goal has not arrived: that is the cabinet's problem
+    stuck = CellArm(SwingingArm(2 * config.free_tolerance), cell_ik(), sim_layout(), config, [], READY_QPOS)
+    with pytest.raises(MotionError, match="did not finish the retreat motion"):
+        stuck.run("retreat", move)
+    assert not stuck.unsettled

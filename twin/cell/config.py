@@ -21,11 +21,11 @@ from twin.scene.catalog import PART_CLASSES
 
 #: Pick thresholds above the floor for the classes the shipped detector confuses, measured by
 #: benchmarks/bench_class_confidence.py on 300 development tables (seeds 200..499, one frame each,
-#: detections matched to the true parts at IoU 0.5); each is the lowest score at which at most 0.5 % of
-#: that class's detections are another part: predicted tee valves 4 of 389 wrong at >= 0.6, none of 348
-#: at >= 0.7; flange couplings (elbows) 2 of 398 at >= 0.7, 1 of 388 at >= 0.75; valves 1 of 327 at
-#: >= 0.7. Screwdrivers 1 of 307 at >= 0.6; elbows and six-port valves: none at >= 0.6.
-CLASS_PICK_CONFIDENCE = {"tee_valve": 0.7, "flange_coupling": 0.75, "valve": 0.7}
+#: detections matched to the true parts at IoU 0.5) for the YOLOv5s-I shipped on 2026-12-15 (640 px); each
+#: is the lowest score at which at most 0.5 % of that class's detections are another part: predicted tee
+#: valves 4 of 414 wrong at >= 0.6, 2 of 398 at >= 0.7; valves 3 of 399 at >= 0.6, 1 of 342 at >= 0.7.
+#: Flange couplings 1 of 420 and six-port valves 1 of 439 at >= 0.6; elbows and screwdrivers none at >= 0.6.
+CLASS_PICK_CONFIDENCE = {"tee_valve": 0.7, "valve": 0.7}
 
 
 @dataclass(frozen=True)
@@ -64,7 +64,8 @@ class CellConfig:
         close_margin: Time [s] beyond ``settle_time`` the fingers may take to close (they may creep on a
             part that rolls between them; the opening is read anyway).
         open_margin: Time [s] beyond ``settle_time`` the fingers may take to open.
-        approach_clearance: Height [m] of the approach / lift point above the grasp.
+        approach_clearance: Least height [m] of the approach / lift point above the grasp (higher where a
+            neighbour stands taller: twin.cell.grasp.approach_clearance).
         speed: Fraction (0, 1] of the arm's joint limits used for motions.
         holding_speed: The fraction (0, 1] used while a part is held (gentler on the grip).
         back_off_speed: The fraction (0, 1] used to go back the way it came after a blocked motion.

@@ -38,7 +38,7 @@ from twin.cell import choice, placing
 from twin.cell.caught import is_caught
 from twin.cell.choice import SpotCounter
 from twin.cell.config import CellConfig
-from twin.cell.grasp import Grasp, GraspPlanner
+from twin.cell.grasp import Grasp, GraspPlanner, approach_clearance
 from twin.cell.layout import CellLayout
 from twin.cell.motion import CellArm, cell_ik, check_time, clear_time
 from twin.cell.perception import PartView, Perception, check_frame
@@ -307,7 +307,7 @@ class SortingCell:
                         q,
                         T_grasp,
                         self.controller.limits,
-                        clearance=cfg.approach_clearance,
+                        clearance=approach_clearance(v.height_map, grasp, cfg.approach_clearance),
                         speed=cfg.speed,
                         tcp_speed=cfg.tcp_speed,
                         tcp_accel=cfg.tcp_accel,
@@ -329,16 +329,20 @@ class SortingCell:
         """Pick, verify, place (or set aside); whatever happened, end with open fingers where the camera
         sees the table: over a bin row already, or at the observe pose. Where the open fingers were over
         the table (a failure, a set-aside), the gripper is checked for a caught part first
-        (:meth:`_gripper_clear`); False if one stays caught (the arm then waits over the table)."""
+        (:meth:`_gripper_clear`), and so is it where a motion ended without the arm coming to rest (something
+        hanging from the gripper swings it); False if a part stays caught (the arm then waits over the table)."""
         self._pick_and_place_steps(attempt, pick)
         if self.controller.read_gripper() < self.config.min_held_opening:
             self.controller.open_gripper()
-        if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
+        over_table = not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3])
+        if over_table or self.arm.unsettled:  # the arm swinging after a motion: something hangs from it
+            self.arm.unsettled = False
             self._timer.enter("check")
             if not self._gripper_clear(attempt.record):
                 return False
             self._timer.enter("observe")
             self.arm.move_to_observe()
+            self._next_look = None  # taken before the check: the table may have changed since
         return True
 
     def _gripper_clear(self, rec: EpisodeRecord) -> bool:
@@ -388,11 +392,11 @@ class SortingCell:
         timer.enter("carry")
         if pick.set_aside_to is not None:
             poses = placing.set_aside_poses(plan.T_grasp, pick.set_aside_to, cfg)
-            self._place(attempt, pick, poses, lead_in=plan.lift)
+            self._place(attempt, pick, poses, lead_in=self.arm.lift_off(plan, plan.T_above[2, 3]))
         else:
             poses = self._bin_poses(pick.cls, pick, plan.T_above)  # counts the part into its bin's pile first
             top = placing.carry_height(self.layout, self.bin_fill, pick.grasp.height, cfg)
-            self._place(attempt, pick, poses, verify=True, lead_in=self.arm.lift_over_bins(plan, top), carry_top=top)
+            self._place(attempt, pick, poses, verify=True, lead_in=self.arm.lift_off(plan, top), carry_top=top)
 
     def _bin_poses(self, cls: str, pick: PickRecord, T_held: np.ndarray) -> list[np.ndarray]:
         """Release poses over the bin of ``cls`` for the held part; counts it into that bin's fill."""

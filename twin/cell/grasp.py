@@ -57,6 +57,10 @@ MIN_FACE_FILL = 0.6
 FACE_DEPTH = 0.006
 #: Smallest share of a squeezed run that must be the detected part.
 MIN_PART_SHARE = 0.8
+#: Least height [m] of the finger tips, at the point the straight descent starts from, above anything on the
+#: table within APPROACH_RADIUS [m] of the grasp (the reach of the palm and the fingers about the TCP).
+APPROACH_TIP_CLEARANCE = 0.02
+APPROACH_RADIUS = float(np.hypot(PALM_HALF_CLOSING, PALM_HALF_JAW))
 #: Closing directions tried [rad] (the gripper is symmetric under a half turn).
 ANGLES = np.deg2rad(np.arange(0.0, 180.0, 15.0))
 
@@ -108,6 +112,19 @@ class Grasp:
             "centroid_distance_mm": round(self.centroid_distance * 1000, 1),
             "contact": round(self.contact, 2),
         }
+
+
+def approach_clearance(hm: HeightMap, grasp: Grasp, minimum: float) -> float:
+    """Height [m] above the grasp of the point where the joint-space approach hands over to the straight
+    descent: ``minimum``, or higher where something in ``hm`` within APPROACH_RADIUS of the grasp stands so
+    tall that the finger tips there would not clear it by APPROACH_TIP_CLEARANCE (a pile beside the part,
+    which the end of a curved approach could sweep into). The straight descent below that point keeps to
+    the column the planner found free."""
+    rows, cols = np.indices(hm.heights.shape)
+    xy = hm.to_base_xy(rows.ravel(), cols.ravel())
+    near = np.linalg.norm(xy - grasp.T_base_tcp[:2, 3], axis=1) <= APPROACH_RADIUS
+    top = float(hm.heights.ravel()[near].max()) if near.any() else 0.0
+    return max(minimum, top + APPROACH_TIP_CLEARANCE + TIP_BELOW_TCP - grasp.height)
 
 
 def gripper_yaw(closing_angle: float) -> float:

@@ -72,6 +72,8 @@ class CellArm:
         self.observers = observers
         self.observe_seed = np.asarray(observe_seed, dtype=float)
         self._q_observe: np.ndarray | None = None  # solved once, on first use
+        #: Set when a motion ended at its goal without coming to rest (see :meth:`finish`); the loop clears it.
+        self.unsettled = False
 
     def run(
         self, name: str, trajectory: JointTrajectory, *, may_block: bool = False, speed: float | None = None
@@ -95,13 +97,28 @@ class CellArm:
 
     def finish(self, running: Running, *, may_block: bool = False, tolerance: float | None = None) -> bool:
         """Wait for a motion from :meth:`start` to arrive (within ``tolerance`` [rad]; default as :meth:`run`
-        says); the waiting ends ``blocked_after`` (may block) or ``motion_timeout`` past its planned end."""
+        says); the waiting ends ``blocked_after`` (may block) or ``motion_timeout`` past its planned end.
+
+        A motion through free space whose trajectory has ended with the joints at its goal but that does
+        not come to rest counts as arrived, and :attr:`unsettled` is set: something hanging from the
+        gripper keeps the arm swinging (the loop then checks the gripper for a caught part)."""
         cfg = self.config
         end = running.started + running.sent.duration + (cfg.blocked_after if may_block else cfg.motion_timeout)
         if tolerance is None:
             tolerance = cfg.arrive_tolerance if running.name == "descend" else cfg.free_tolerance
         timeout = max(end - self.clock(), cfg.check_period)
-        return self.wait(running.name, timeout=timeout, may_block=may_block, tolerance=tolerance)
+        if self.wait(running.name, timeout=timeout, may_block=True, tolerance=tolerance):
+            return True
+        if may_block:
+            return False
+        status = self.controller.status()
+        q = status.joints
+        if not status.moving and q is not None and np.abs(q - running.sent.target).max() <= tolerance:
+            self.unsettled = True
+            for o in self.observers:
+                o.on_motion(running.name, self.controller)
+            return True
+        raise MotionError(f"the arm did not finish the {running.name} motion in time; check the cabinet status")
 
     def wait(
         self, name: str, timeout: float | None = None, *, may_block: bool = False, tolerance: float | None = None
@@ -173,11 +190,11 @@ class CellArm:
             self.stop()
             self.run("observe", self.move_to(self.observe_q(ctrl.read_joints()), speed))
 
-    def lift_over_bins(self, plan: PickPlan, top: float) -> JointTrajectory:
-        """The lift off the table with the part held, straight up to TCP height ``top`` [m]
-        (:func:`placing.carry_height`) or to the planned lift point if that is higher (the carry that follows
-        may pass over other bins), leaving its top at ``lift_exit_speed`` so that the carry takes over
-        without a stop; the planned lift (which stops at its top) where the line cannot be reached."""
+    def lift_off(self, plan: PickPlan, top: float) -> JointTrajectory:
+        """The lift off the table with the part held, straight up to TCP height ``top`` [m] (for a carry to a
+        bin :func:`placing.carry_height`: it may pass over other bins) or to the planned lift point if that
+        is higher, leaving its top at ``lift_exit_speed`` so that the carry takes over without a stop; the
+        planned lift (which stops at its top) where the line cannot be reached."""
         T_high = plan.T_grasp.copy()
         T_high[2, 3] = max(top, plan.T_above[2, 3])
         lim, cfg = self.controller.limits, self.config

@@ -249,19 +249,24 @@ def write_report(out: Path, summary: dict, keeper: FrameKeeper, *, title: str = 
         text += [" | ".join(f"![{k}]({v})" for k, v in images.items()).join(["| ", " |"]), ""]
     record = keeper.record
     if record is not None and record.picks:
+        phases = [k for k in PHASES if any(k in p.phases for p in record.picks)]
         text += [
             "## Picks",
             "",
-            "| # | class | score | outcome | grasp width mm | cell time s |",
-            "|---|---|---|---|---|---|",
+            "Cell time per phase [s] from the end of the attempt before (the wait for the frame's detections,"
+            " then the motions).",
+            "",
+            "| # | class | score | outcome | grasp width mm | cell time s | " + " | ".join(phases) + " |",
+            "|---|---|---|---|---|---|" + "---|" * len(phases),
         ]
         for p in record.picks:
             stage = f" ({p.stage})" if p.stage else ""
             if p.note and p.note != "target left the table":
                 stage += f": {p.note}"
+            times = " | ".join(f"{p.phases[k]:.2f}" if k in p.phases else "" for k in phases)
             text.append(
                 f"| {p.index + 1} | {p.cls} | {p.score:.2f} | {p.outcome}{stage} | {p.grasp.width * 1000:.0f} |"
-                f" {p.sim_time:.1f} |"
+                f" {p.sim_time:.1f} | {times} |"
             )
         text.append("")
     path = out / "report.md"
