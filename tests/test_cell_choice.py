@@ -18,6 +18,7 @@ from twin.cell.choice import (
     maybe_under,
     same_part,
     screen_views,
+    still_there,
 )
 from twin.cell.config import CellConfig
 from twin.cell.layout import Bin, CellLayout
@@ -191,6 +192,11 @@ def test_held_class_from_the_frame_over_the_bin():
     )
     # a part that vanished beyond neighbour_radius is not what the fingers took
     assert held_class(target, before, [target, neighbour], CFG)[0] is None
+    # the neighbour's detection vanished but the depth frame shows it still lies there: it stayed behind
+    footprint = neighbour.height_map.to_base_xy(*np.nonzero(neighbour.height_map.part))
+    assert still_there(neighbour, footprint + 0.001) and not still_there(neighbour, footprint + 0.02)
+    assert held_class(target, before, [far], CFG, footprint) == ("valve", "target left the table")
+    assert held_class(target, before, [far], CFG, np.zeros((0, 2)))[0] is None  # its footprint is empty now
     # an unsure neighbour vanished: unclear, set aside
     unsure = part("elbow", score=0.4, box=(150, 100, 190, 140), xy=(0.55, 0.0))
     assert held_class(target, [target, unsure], [target], CFG) == (

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from twin.cell.config import CellConfig
 from twin.cell.layout import CellLayout
@@ -160,15 +161,23 @@ def same_part(a: PartView, b: PartView, min_iou: float) -> bool:
 
 
 def held_class(
-    target: PartView, chosen_from: Sequence[PartView], seen_now: Sequence[PartView], config: CellConfig
+    target: PartView,
+    chosen_from: Sequence[PartView],
+    seen_now: Sequence[PartView],
+    config: CellConfig,
+    occupied_now: np.ndarray | None = None,
 ) -> tuple[str | None, str]:
     """What vision says the gripper holds, from the frame taken with the part over its bin.
 
     ``target`` was picked from the views ``chosen_from``; ``seen_now`` are the views of the frame over
-    the bin. The target left the table: the class it was detected as, unless a neighbour of another
-    class within ``config.neighbour_radius`` [m] vanished with it (both may hang in the fingers: None).
-    The target is still there (the grasp took a neighbour): the class of the one confident neighbour
-    that vanished, or None (unknown) if there is not exactly one. Returns (class or None, a note).
+    the bin. A neighbour within ``config.neighbour_radius`` [m] has vanished when its detection is not
+    seen again and, with ``occupied_now`` (base-frame (x, y) [m] of the new frame's points above the
+    table, :meth:`Perception.occupied_xy`), when its footprint is no longer occupied either (a detection
+    can change or drop out while the part lies where it lay: :func:`still_there`). The target left the
+    table: the class it was detected as, unless a neighbour of another class vanished with it (both may
+    hang in the fingers: None). The target is still there (the grasp took a neighbour): the class of the
+    one confident neighbour that vanished, or None (unknown) if there is not exactly one. Returns (class
+    or None, a note).
     """
     gone = [
         v
@@ -176,6 +185,7 @@ def held_class(
         if v is not target
         and np.linalg.norm(v.position[:2] - target.position[:2]) <= config.neighbour_radius
         and not any(same_part(v, w, config.same_part_iou) for w in seen_now)
+        and not (occupied_now is not None and still_there(v, occupied_now))
     ]
     if not any(same_part(target, w, config.same_part_iou) for w in seen_now):
         other = [v for v in gone if v.detection.class_name != target.detection.class_name]
@@ -187,3 +197,22 @@ def held_class(
         cls = sure[0].detection.class_name
         return cls, f"target still on the table; took the {cls} beside it"
     return None, "target still on the table; what was taken is unclear"
+
+
+#: Share of a part's footprint that must still be occupied in a later frame for it to lie there still,
+#: and how near [m] a point of that frame must be to a footprint cell to occupy it.
+STILL_THERE_FRACTION = 0.6
+STILL_THERE_RADIUS = 0.004
+
+
+def still_there(view: PartView, occupied_now: np.ndarray) -> bool:
+    """Whether the part of ``view`` still lies where it was seen: at least STILL_THERE_FRACTION of its
+    footprint (its height map's part cells) has a point of ``occupied_now`` ((N, 2) base-frame (x, y) [m]
+    above the table) within STILL_THERE_RADIUS. False without a height map."""
+    hm = view.height_map
+    if hm is None or not hm.part.any() or len(occupied_now) == 0:
+        return False
+    rows, cols = np.nonzero(hm.part)
+    cells = hm.to_base_xy(rows, cols)
+    dist, _ = cKDTree(np.asarray(occupied_now, dtype=float)).query(cells, distance_upper_bound=STILL_THERE_RADIUS)
+    return float(np.isfinite(dist).mean()) >= STILL_THERE_FRACTION

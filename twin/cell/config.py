@@ -98,7 +98,8 @@ class CellConfig:
         max_unhook_attempts: Times [count] the cell tries to put down a part caught on the gripper (seen from
             the check pose) before it stops and asks for it to be removed.
         unhook_height: TCP height [m] above the table to which the gripper goes down to put a caught part
-            down (the finger tips 5 cm above it: a hanging part lands).
+            down (the finger tips 1 cm above it: a part between or under the fingers rests on the table).
+        unhook_slide: Distance [m] the open fingers then slide along the closing axis, away from the part.
         perception_time: Time [s] from a frame's capture until its detections are ready on the cell's computer,
             allowed on the clock of a backend that stands still while the host computes (the synchronous
             simulation; other clocks run on by themselves), and the time the loop plans with when it takes
@@ -162,7 +163,8 @@ class CellConfig:
     spot_edge: float = 0.08
     spot_cell: float = 0.005
     max_unhook_attempts: int = 2
-    unhook_height: float = 0.06
+    unhook_height: float = 0.02
+    unhook_slide: float = 0.03
     perception_time: float = 0.25
     # when a motion has arrived, is blocked, or failed
     blocked_after: float = 0.6
@@ -293,6 +295,7 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "spot_cell": _POSITIVE,
     "max_unhook_attempts": _NOT_NEGATIVE,
     "unhook_height": _POSITIVE,
+    "unhook_slide": _NOT_NEGATIVE,
     "perception_time": _NOT_NEGATIVE,
     "blocked_after": _POSITIVE,
     "motion_timeout": _POSITIVE,

@@ -35,7 +35,7 @@ import numpy as np
 
 from twin.camera import Camera, Frame
 from twin.cell import choice, placing
-from twin.cell.caught import is_caught
+from twin.cell.caught import catch_volume_points, is_caught
 from twin.cell.choice import SpotCounter
 from twin.cell.config import CellConfig
 from twin.cell.grasp import Grasp, GraspPlanner, approach_clearance
@@ -327,28 +327,32 @@ class SortingCell:
 
     def _pick_and_place(self, attempt: Attempt, pick: PickRecord) -> bool:
         """Pick, verify, place (or set aside); whatever happened, end with open fingers where the camera
-        sees the table: over a bin row already, or at the observe pose. Where the open fingers were over
-        the table (a failure, a set-aside), the gripper is checked for a caught part first
+        sees the table: over a bin row already, or at the observe pose. Where the open fingers came down
+        over the table (a failure, a set-aside), the gripper is checked for a caught part first
         (:meth:`_gripper_clear`), and so is it where a motion ended without the arm coming to rest (something
         hanging from the gripper swings it); False if a part stays caught (the arm then waits over the table)."""
         self._pick_and_place_steps(attempt, pick)
         if self.controller.read_gripper() < self.config.min_held_opening:
             self.controller.open_gripper()
-        over_table = not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3])
-        if over_table or self.arm.unsettled:  # the arm swinging after a motion: something hangs from it
+        # the open fingers came down over the table (a failure, a set-aside, a carry put down), or the arm
+        # swings after a motion (something hangs from it): nothing may ride along to the bins
+        fingers_over_table = pick.outcome != PLACED and pick.stage != "transfer"
+        if fingers_over_table or self.arm.unsettled:
             self.arm.unsettled = False
             self._timer.enter("check")
             if not self._gripper_clear(attempt.record):
                 return False
+            self._next_look = None  # taken before the check: the table may have changed since
+        if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
             self._timer.enter("observe")
             self.arm.move_to_observe()
-            self._next_look = None  # taken before the check: the table may have changed since
         return True
 
     def _gripper_clear(self, rec: EpisodeRecord) -> bool:
         """Look for a part caught on the open gripper from the check pose over the table
-        (:mod:`twin.cell.caught`); put one down on a free spot of the table (down, close, open, up) and
-        look again, up to ``max_unhook_attempts`` times. False if something is still caught."""
+        (:mod:`twin.cell.caught`); put one down on a free spot of the table (down, close, open, slide the
+        fingers away from the side it sticks to, up) and look again, up to ``max_unhook_attempts`` times.
+        False if something is still caught."""
         cfg, ctrl = self.config, self.controller
         for tries in range(cfg.max_unhook_attempts + 1):
             self.arm.run("check", self.arm.check_move(ctrl.read_joints()))
@@ -356,13 +360,15 @@ class SortingCell:
             ctrl.wait_until_clock(t_capture + self._perception_allowance())
             rec.gripper_checks += 1
             points = self.perception.points(dataclasses.replace(frame, segmentation=None))
-            if not is_caught(points, ctrl.read_tcp_pose(), ctrl.read_gripper()):
+            T_tcp, opening = ctrl.read_tcp_pose(), ctrl.read_gripper()
+            if not is_caught(points, T_tcp, opening):
                 return True
             rec.caught += 1
             spot = self._free_spot(frame)
             if tries == cfg.max_unhook_attempts or spot is None:
                 return False
-            self.arm.put_down(spot)
+            side = float(np.median(catch_volume_points(points, T_tcp, opening)[:, 1]))
+            self.arm.put_down(spot, side if tries % 2 == 0 else -side)  # away from it, then the other way
         return False
 
     def _pick_and_place_steps(self, attempt: Attempt, pick: PickRecord) -> None:
@@ -494,8 +500,10 @@ class SortingCell:
         pick.outcome = SET_ASIDE if pick.set_aside_to is not None else PLACED
         ctrl.open_gripper(pick.grasp.opening if pick.set_aside_to is not None else None)
         self.arm.wait("release", may_block=True)
-        # (over the table, after a set-aside, the gripper is checked before the arm leaves: _pick_and_place)
         retreat = place.lift if arrived else self.arm.move_to(place.descend.start, cfg.blocked_retreat_speed)
+        if pick.set_aside_to is None and not self.layout.camera_clear(self.ik.forward(retreat.end)[:3, 3]):
+            retreat = retreat.then(self.arm.observe_move(retreat.end))  # on to where the camera sees the table
+        # (after a set-aside the gripper is checked over the table first: _pick_and_place)
         # the next frame is taken as soon as the rising arm is out of the camera's view, and its detections
         # are found while it rises on
         clear_at = clear_time(self.layout, retreat)
@@ -508,7 +516,10 @@ class SortingCell:
     def _check_held(self, attempt: Attempt, pick: PickRecord) -> tuple[str | None, Look]:
         """The frame over the bins: which part the fingers hold (:func:`choice.held_class`), and the look."""
         over_bin = self._look(attempt.record)
-        held, pick.note = choice.held_class(attempt.chosen.view, attempt.look.views, over_bin.views, self.config)
+        occupied = self.perception.occupied_xy(over_bin.frame)
+        held, pick.note = choice.held_class(
+            attempt.chosen.view, attempt.look.views, over_bin.views, self.config, occupied
+        )
         return held, over_bin
 
     def _reroute(

@@ -259,24 +259,37 @@ class CellArm:
         q = self.ik.nearest_equivalent(solve_or_raise(self.ik, T, q_from, "gripper check").q, q_from)
         return plan_joint_move_to(self.controller, q, self.config.speed)
 
-    def put_down(self, spot: np.ndarray) -> None:
+    def put_down(self, spot: np.ndarray, side: float) -> None:
         """Put a caught part down on the free ``spot`` [m] of the table: over it, straight down until the TCP
-        is ``unhook_height`` above the table (or the fingers meet something), close and open the fingers
-        (what is wedged between them is squeezed and let go), and straight back up."""
-        cfg, ctrl = self.config, self.controller
+        is ``unhook_height`` above the table (or the fingers meet something: the part rests on the table),
+        close and open the fingers (what is wedged between them is squeezed and let go), slide the open
+        fingers ``unhook_slide`` along the closing axis towards ``side`` (the sign of the tool y on which the
+        caught part lies: the finger it sticks to moves away from it while the table holds it), and rise
+        straight up."""
+        cfg, ctrl, lim = self.config, self.controller, self.controller.limits
         q = ctrl.read_joints()
         T_now = ctrl.read_tcp_pose()
         T_down = top_down_pose([spot[0], spot[1], self.layout.table_height + cfg.unhook_height], self.layout.check_yaw)
         clearance = max(T_now[2, 3] - T_down[2, 3], cfg.approach_clearance)
-        plan = plan_pick(self.ik, q, T_down, ctrl.limits, clearance=clearance, speed=cfg.speed, tcp_speed=cfg.tcp_speed)
+        plan = plan_pick(self.ik, q, T_down, lim, clearance=clearance, speed=cfg.speed, tcp_speed=cfg.tcp_speed)
         self.run("descend", plan.approach.then(plan.descend), may_block=True)
         ctrl.close_gripper(cfg.grip_force)
         self.wait("close", timeout=cfg.settle_time + cfg.close_margin, may_block=True)
         ctrl.open_gripper()
         self.wait("release", may_block=True)
-        lift = plan_joint_move_to(ctrl, plan.lift.end, cfg.back_off_speed)
-        if not self.run("lift", lift, may_block=True):
-            self.stop()
+        here = ctrl.read_tcp_pose()
+        aside = here.copy()
+        aside[:3, 3] += cfg.unhook_slide * np.sign(side or 1.0) * here[:3, 1]
+        up = aside.copy()
+        up[2, 3] = self.ik.forward(plan.lift.end)[2, 3]
+        line = {"speed": cfg.back_off_speed, "tcp_speed": cfg.tcp_speed, "dt": lim.command_period}
+        for T_from, T_to in ((here, aside), (aside, up)):
+            try:
+                move = plan_cartesian_line(self.ik, T_from, T_to, ctrl.read_joints(), lim.qd_max, lim.qdd_max, **line)
+            except UnreachableError:
+                move = self.move_to(plan.lift.end, cfg.back_off_speed)
+            if not self.run("lift", move, may_block=True):
+                self.stop()
 
     def at_observe(self) -> bool:
         """Whether the arm is at the observe pose (within ``free_tolerance`` per joint)."""
