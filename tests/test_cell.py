@@ -105,22 +105,6 @@ def test_the_descent_starts_above_a_tall_neighbour():
     assert approach_clearance(far, GraspPlanner().plan(far, "valve"), 0.08) == 0.08
 
 
-def test_no_finger_goes_into_a_hole_through_the_part():
-    def ring(outer, bore):  # a 30 mm tall ring lying flat (a flange coupling), its bore down to the table
-        rr, cc = np.mgrid[:90, :90]
-        r = np.hypot(rr - 45, cc - 45) * CELL
-        part = (r <= outer) & (r >= bore)
-        return HeightMap((0.0, 0.0), CELL, np.where(part, 0.03, 0.0).astype(np.float32), part)
-
-    # 70 mm across: gripped across the whole ring, both fingers outside it
-    g = GraspPlanner().plan(ring(0.035, 0.017), "flange_coupling")
-    assert g is not None and g.width == pytest.approx(0.070, abs=0.005)
-    assert np.linalg.norm(g.T_base_tcp[:2, 3] - 45 * CELL) < 0.006
-    # 80 mm across, too wide for the fingers: the 15 mm wall with one finger in the 50 mm bore would hold it,
-    # and hook it when the fingers open over the bin; no grasp instead
-    assert GraspPlanner().plan(ring(0.040, 0.025), "flange_coupling") is None
-
-
 def test_no_grasp_when_neighbours_hem_the_part_in():
     walls = [
         ((10, 50), (17, 23), 0.06),

@@ -11,8 +11,7 @@ run of obstacle cells through the part, so that run must
 * stand higher than the pad centre, so the pads squeeze the part and not just graze a lip,
 * rise to the pad centre at both ends, so the pads press on flanks, not on a surface sloping away,
 * meet the pads over most of their width (a face, not a corner squeezed across its diagonal),
-* leave the palm above the fingers clear of anything taller (a part on a pile next to it),
-* keep out of holes through the part (a finger in a flange's bore hooks the part and carries it back).
+* leave the palm above the fingers clear of anything taller (a part on a pile next to it).
 
 Among valid candidates the planner takes the one nearest the part's centroid seen from above (least
 torque on the pads), then the one with the most pad contact, then the narrowest. Per-class rules keep
@@ -28,7 +27,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import ndimage
 
 from twin.cell.perception import HeightMap
 from twin.control.ik import top_down_pose
@@ -181,13 +179,9 @@ class GraspPlanner:
         palm = np.ones(
             (2 * int(np.ceil(PALM_HALF_JAW / hm.cell)) + 1, 2 * int(np.ceil(PALM_HALF_CLOSING / hm.cell)) + 1), np.uint8
         )
-        # a hole through the part (a flange's bore, a handle's eye) is no place for a finger: one closed
-        # inside it hooks the part, which then rides back out of the bin on the open fingers
-        holes = ndimage.binary_fill_holes(hm.part) & ~hm.part
-        solid = np.where(holes, np.maximum(hm.heights, top), hm.heights).astype(np.float32)
         best_key, best = None, None
         for angle in ANGLES:
-            heights = _rotate(solid, angle, size, cv2.INTER_NEAREST)
+            heights = _rotate(hm.heights, angle, size, cv2.INTER_NEAREST)
             part = _rotate(hm.part.astype(np.uint8), angle, size, cv2.INTER_NEAREST)
             h_strip = cv2.dilate(heights, strip)  # highest point under the finger's width
             part_strip = cv2.dilate(part, strip).astype(np.int32)
