@@ -1,12 +1,12 @@
 """The sorting cell end to end over many seeded episodes: success, correct bins, speed, failure causes.
 
-Each episode lays 6-12 random parts (classes uniform; ``--parts MIN MAX`` for another density: the dense
-table is ``--parts 15 20``, the sparse one ``--parts 1 3``) on the simulated table, and the loop (``twin.cell``)
-sorts them with the shipped YOLOv5s-I, the hand-eye calibration made once at the start (simulated,
-REFINED), mink IK and the simulated backend; SimTruth scores where every part ended. Episodes run in
-``--workers`` processes (one torch thread each); the real-time factor of an episode is its simulated
-time over its wall time with the other workers sharing the cores, so on 2 cores and 2 workers each loop
-had about one core.
+Each episode lays 6-12 random parts (classes uniform; ``--parts MIN MAX`` for another density: the dense table
+is ``--parts 15 20 --piled``, parts resting on each other; the sparse one ``--parts 1 3``) on the simulated
+table, and the loop (``twin.cell``) sorts them with the shipped YOLOv5s-I, the hand-eye calibration made once
+at the start (simulated, REFINED), mink IK and the simulated backend; SimTruth scores where every part ended.
+Episodes run in ``--workers`` processes (one torch thread each); the real-time factor of an episode is its
+simulated time over its wall time with the other workers sharing the cores, so on 2 cores and 2 workers each
+loop had about one core.
 
 Held-out seeds: the default seeds 10000.. were not used while developing the loop (that used 0..199).
 
@@ -17,7 +17,7 @@ detection included) at least 5x real time on 2 CPU cores. The dense and sparse t
 The summary adds the cell time per phase and the clean picks' median cycle time (``twin.cell.report``), the
 perception time allowed on the simulated clock beside the measured wall time, and per class the sorted rate.
 
-Run: ``python benchmarks/bench_sort.py [--episodes 100] [--first-seed 10000] [--parts 6 12] [--workers 2]
+Run: ``python benchmarks/bench_sort.py [--episodes 100] [--first-seed 10000] [--parts 6 12] [--piled] [--workers 2]
 [--weights FILE] [--cell-config FILE] [--json FILE] [--no-record]``
 """
 
@@ -56,12 +56,14 @@ def _episode(job: tuple[int, str, int, int, dict]) -> dict:
     from twin.cell.config import CellConfig
     from twin.cell.simulated import random_classes, run_sim_episode
 
-    seed, calibration, lo, hi, settings = job
+    seed, calibration, lo, hi, piled, settings = job
     t0 = time.perf_counter()
     try:
         classes = random_classes(seed, lo, hi)
         config = CellConfig.from_json(settings)
-        ep = run_sim_episode(classes, seed=seed, detector=_detector, calibration=Path(calibration), config=config)
+        ep = run_sim_episode(
+            classes, seed=seed, detector=_detector, calibration=Path(calibration), config=config, piled=piled
+        )
     except Exception as exc:  # an episode that fails is a result too: count it, keep going
         return {"seed": seed, "crashed": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0}
     return {"seed": seed, "episode": ep, "wall_s": time.perf_counter() - t0}
@@ -72,6 +74,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--first-seed", type=int, default=10000)
     ap.add_argument("--parts", type=int, nargs=2, default=(6, 12), metavar=("MIN", "MAX"), help="parts per table")
+    ap.add_argument("--piled", action="store_true", help="parts may rest on each other (the dense table)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--weights", type=Path, help="detector checkpoint (default: the shipped YOLOv5s-I)")
     ap.add_argument("--cell-config", type=Path, help="cell settings file (twin run --cell-config)")
@@ -96,7 +99,8 @@ def main() -> None:
         ctx = mp.get_context("spawn")  # no EGL context across a fork
         with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init_worker, initargs=(1, weights)) as pool:
             results = []
-            for i, r in enumerate(pool.map(_episode, [(s, str(calibration), *args.parts, settings) for s in seeds])):
+            jobs = [(s, str(calibration), *args.parts, args.piled, settings) for s in seeds]
+            for i, r in enumerate(pool.map(_episode, jobs)):
                 results.append(r)
                 ep = r.get("episode")
                 status = r.get("crashed") or (
@@ -111,10 +115,11 @@ def main() -> None:
     rtf = [e.record.sim_time / e.record.wall_time for e in episodes if e.record.wall_time > 0]
     t = summary["truth"]
     lo, hi = args.parts
-    standard = (lo, hi) == (6, 12)
+    standard = (lo, hi) == (6, 12) and not args.piled
     result = {
         "episodes": args.episodes,
         "parts_per_table": [lo, hi],
+        "piled": args.piled,
         "weights": weights or "shipped",
         "cell_config": str(args.cell_config) if args.cell_config else "defaults",
         "seeds": [args.first_seed, args.first_seed + args.episodes - 1],
@@ -140,7 +145,8 @@ def main() -> None:
     shares = ", ".join(f"{k} {v * 100:.0f} %" for k, v in tl["phase_share"].items())
     per_class = ", ".join(f"{c} {v['sorted_rate'] * 100:.1f} %" for c, v in t["per_class"].items())
     line = (
-        f"{args.episodes} episodes (seeds {args.first_seed}..{args.first_seed + args.episodes - 1}, {lo}-{hi} parts, "
+        f"{args.episodes} episodes (seeds {args.first_seed}..{args.first_seed + args.episodes - 1}, {lo}-{hi} parts"
+        f"{' piled' if args.piled else ''}, "
         f"weights {weights or 'shipped'}, cell settings {result['cell_config']}, "
         f"{t['parts']} parts): {t['correct_bin']} in the right bin = sorted {t['sorted_rate'] * 100:.1f} %, "
         f"correct-bin rate {t['correct_bin_rate'] * 100:.2f} % ({t['mis_sorted']} mis-sorted, {t['left_on_table']} "

@@ -99,6 +99,7 @@ def run_sim_episode(
     time_scale: float = 8.0,
     faults: Sequence = (),
     on_ready: Callable[[SortingCell], None] | None = None,
+    piled: bool = False,
 ) -> SimEpisode:
     """Lay out ``classes`` at random (``seed``), sort them, and score the result against the truth.
 
@@ -113,11 +114,12 @@ def run_sim_episode(
         make_observers: Builds more observers once the cell and the perception exist (e.g. a rerun
             logger that shows the simulated cell and the calibrated camera pose).
         on_ready: Called with the SortingCell before it runs (e.g. to hook a signal handler to stop()).
+        piled: A dense table whose parts rest on each other (SimCell.build).
     """
     backend_cls = backend_class(backend)  # ConfigError listing the registered names
     config = config or CellConfig()
     layout = sim_layout()
-    sim = SimCell.build(list(classes), seed=seed)
+    sim = SimCell.build(list(classes), seed=seed, piled=piled)
     truth = SimTruth(sim, layout, config.pick_confidence)
     with contextlib.ExitStack() as stack:
         drive = backend_cls.on_sim_cell(

@@ -32,6 +32,11 @@ TCP_SITE = GRIPPER_PREFIX + "tcp"
 CAMERA_NAME = "d435_color"
 
 
+#: MuJoCo arena of the cell without parts, and what each part adds to it [bytes].
+CELL_ARENA_BYTES = 16 << 20
+ARENA_BYTES_PER_PART = 4 << 20
+
+
 def part_prefix(index: int) -> str:
     """Name prefix of part instance ``index``."""
     return f"part{index:02d}/"
@@ -89,6 +94,9 @@ def build_cell_spec(part_classes: Sequence[str], *, with_gripper: bool = True) -
         source = part_specs[cls].copy()
         body = frame.attach_body(source.body(cls), part_prefix(index), "")
         body.add_freejoint(name=part_prefix(index) + "free")
+    # Arena (contacts, constraints, solver stack) sized for the parts: a dense table spawned as piles makes
+    # thousands of constraints in its first steps, more than MuJoCo's default for the model.
+    spec.memory = CELL_ARENA_BYTES + ARENA_BYTES_PER_PART * len(classes)
     return spec, home_qpos
 
 

@@ -18,8 +18,10 @@ from twin.errors import SceneError
 from twin.geometry import make_transform, random_rotation
 from twin.scene.catalog import PartInfo
 
-#: Fraction of the work area that the parts' footprints may cover together.
+#: Fraction of the work area that the parts' footprints may cover together when they lie side by side.
 MAX_AREA_FILL = 0.8
+#: The same for a piled table (footprints overlap, parts rest on each other): beyond it a drop is a tower.
+MAX_PILE_FILL = 2.5
 #: Vertical clearance between spawned bounding spheres [m].
 SPAWN_CLEARANCE = 0.005
 
@@ -48,15 +50,18 @@ class WorkArea:
         return cls(float(cx - hx), float(cx + hx), float(cy - hy), float(cy + hy), float(cz - hz))
 
 
-def check_fits(infos: Sequence[PartInfo], area: WorkArea) -> None:
-    """Raise SceneError if the parts' footprints exceed MAX_AREA_FILL of the work area."""
+def check_fits(infos: Sequence[PartInfo], area: WorkArea, *, piled: bool = False) -> None:
+    """Raise SceneError if the parts' footprints exceed MAX_AREA_FILL of the work area (MAX_PILE_FILL when
+    ``piled``)."""
     need = sum(i.footprint_area for i in infos)
-    have = MAX_AREA_FILL * area.area
+    fill = MAX_PILE_FILL if piled else MAX_AREA_FILL
+    have = fill * area.area
     if need > have:
         per_part = need / max(len(infos), 1)
+        hint = "" if piled else "; a piled table (parts on each other) holds more"
         raise SceneError(
             f"{len(infos)} parts need {need:.3f} m^2 of table but the work area holds {have:.3f} m^2 "
-            f"({area.area:.3f} m^2 x {MAX_AREA_FILL}); at most about {int(have / per_part)} parts of these classes fit"
+            f"({area.area:.3f} m^2 x {fill}); at most about {int(have / per_part)} parts of these classes fit{hint}"
         )
 
 
@@ -74,10 +79,17 @@ def clear_spawn_height(
     return float(z)
 
 
-def random_drop_poses(infos: Sequence[PartInfo], area: WorkArea, rng: np.random.Generator) -> list[np.ndarray]:
+def random_drop_poses(
+    infos: Sequence[PartInfo], area: WorkArea, rng: np.random.Generator, *, piled: bool = False
+) -> list[np.ndarray]:
     """The cell's drop: spawn poses T_base_part (4x4) for the parts, in order, their footprints inside the
-    work area (SceneError if they do not fit on it; see :func:`drop_poses`)."""
-    check_fits(infos, area)
+    work area (SceneError if they do not fit on it; see :func:`drop_poses`).
+
+    Args:
+        piled: Allow more parts than lie side by side (up to MAX_PILE_FILL): the same uniform drop, so
+            that parts spawned over earlier ones land on them and the table holds piles.
+    """
+    check_fits(infos, area, piled=piled)
     return drop_poses(infos, area, rng, inside=True)
 
 

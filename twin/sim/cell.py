@@ -97,6 +97,7 @@ class SimCell:
         poses: Sequence[npt.ArrayLike | None] | None = None,
         seed: int | None = None,
         settle: bool = True,
+        piled: bool = False,
     ) -> SimCell:
         """Compile a cell with these parts, place them, and (by default) let them settle.
 
@@ -107,6 +108,8 @@ class SimCell:
             seed: Seed of the random drop poses (twin.seeds: its root stream); needed when a part is dropped
                 at random (None is fine when every part has its pose, or there are none).
             settle: Run physics until the parts are at rest.
+            piled: A dense table: more parts than lie side by side, resting on each other
+                (twin.scene.placement.random_drop_poses).
         """
         if seed is not None and (not isinstance(seed, (int, np.integer)) or isinstance(seed, bool)):
             raise ConfigError(f"seed must be an integer, got {seed!r}")
@@ -115,7 +118,7 @@ class SimCell:
         infos = [part_info(c) for c in part_classes]
         if poses is None or any(p is None for p in poses):
             # before compiling the parts: a huge model would exhaust MuJoCo's memory first
-            check_fits(infos, WorkArea.from_model(compile_cell([]).model))
+            check_fits(infos, WorkArea.from_model(compile_cell([]).model), piled=piled)
             if infos and seed is None:
                 raise ConfigError(
                     "dropping parts at random poses needs a seed: SimCell.build(classes, seed=N) (the same seed "
@@ -123,7 +126,7 @@ class SimCell:
                 )
         sim = cls(compile_cell(part_classes))
         # every part gets a drawn pose (the ones given replace theirs): with no seed nothing drawn is used
-        random_poses = random_drop_poses(infos, WorkArea.from_model(sim.model), rng_for(seed))
+        random_poses = random_drop_poses(infos, WorkArea.from_model(sim.model), rng_for(seed), piled=piled)
         for part, drop in zip(sim.parts, random_poses, strict=True):
             given = None if poses is None else poses[part.index]
             sim.set_part_pose(part.index, drop if given is None else np.asarray(given, dtype=float))
