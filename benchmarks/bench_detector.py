@@ -224,6 +224,7 @@ def run_fps(args) -> dict:
 TRAIN_SIZES = {"256": (256, None), "320": (320, None), "320_native": (320, 640), "640": (640, None)}
 TRAIN_VARIANTS = {
     "fp32": {"bf16": False, "channels_last": False},
+    "fp32_channels_last": {"bf16": False, "channels_last": True},  # what a CPU without native bf16 trains with
     "bf16": {"bf16": True, "channels_last": False},
     "bf16_channels_last": {"bf16": True, "channels_last": True},
 }

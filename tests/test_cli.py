@@ -44,6 +44,9 @@ def test_scene_writes_every_output(tmp_path: Path) -> None:
     for p in parts:
         assert np.array(p["T_base_part"]).shape == (4, 4)
         assert p["visible_pixels"] == int((seg == p["instance"] + 1).sum())
+        ys, xs = np.nonzero(seg == p["instance"] + 1)
+        if xs.size:  # pixel edges, as the dataset's boxes
+            assert p["bbox_xywh"] == [xs.min(), ys.min(), xs.max() + 1 - xs.min(), ys.max() + 1 - ys.min()]
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["max_penetration_mm"] < 1.0
     assert not list(tmp_path.glob(".*staging"))

@@ -35,14 +35,11 @@ def small_config(**changes) -> DatasetConfig:
 
 
 def dataset_files(root: Path) -> dict[str, bytes]:
-    """Every file of a dataset by relative path; data.yaml without its absolute ``path`` line."""
+    """Every file of a dataset by relative path."""
     out = {}
     for p in sorted(root.rglob("*")):
         if p.is_file():
-            data = p.read_bytes()
-            if p.name == "data.yaml":
-                data = b"\n".join(line for line in data.splitlines() if not line.startswith(b"path:"))
-            out[str(p.relative_to(root))] = data
+            out[str(p.relative_to(root))] = p.read_bytes()
     return out
 
 
@@ -56,7 +53,7 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_layout_and_ultralytics_files(reference: Path) -> None:
     data = yaml.safe_load((reference / "data.yaml").read_text())
-    assert data["path"] == str(reference.resolve())
+    assert "path" not in data  # the file's own folder, for ultralytics and twin alike
     assert (data["train"], data["val"], data["test"]) == ("images/train", "images/val", "images/test")
     assert data["names"] == {
         0: "screwdriver",
@@ -134,6 +131,7 @@ def test_yolo_and_coco_agree(reference: Path) -> None:
     for split in ("train", "val", "test"):
         coco = json.loads((reference / f"coco_{split}.json").read_text())
         assert [c["name"] for c in coco["categories"]] == list(DatasetConfig(num=1).classes)
+        assert [c["id"] for c in coco["categories"]] == [1, 2, 3, 4, 5, 6]  # COCO counts from 1, YOLO from 0
         by_image: dict[int, list] = {}
         for ann in coco["annotations"]:
             by_image.setdefault(ann["image_id"], []).append(ann)
@@ -146,7 +144,7 @@ def test_yolo_and_coco_agree(reference: Path) -> None:
             assert len(lines) == len(anns)
             for line, ann in zip(lines, anns, strict=True):
                 cls, box = parse_yolo_line(line, image["width"], image["height"])
-                assert cls == ann["category_id"]
+                assert cls + 1 == ann["category_id"]
                 np.testing.assert_allclose(box, ann["bbox"], atol=1e-3)
 
 
@@ -301,6 +299,36 @@ def test_camera_jitter_stays_within_the_configured_bounds(reference: Path) -> No
     assert max(turns) <= np.deg2rad(2 * 2.0)  # two jitters of <= 2 degrees
 
 
+def test_coco_segmentations_are_the_visible_masks(reference: Path) -> None:
+    from pycocotools import mask as mask_api
+
+    coco = json.loads((reference / "coco_train.json").read_text())
+    assert coco["annotations"]
+    files = {im["id"]: im["file_name"] for im in coco["images"]}
+    for ann in coco["annotations"]:
+        rle = {"size": ann["segmentation"]["size"], "counts": ann["segmentation"]["counts"].encode()}
+        assert int(mask_api.area(rle)) == ann["area"]  # COCO's area: that of the annotation's mask
+        np.testing.assert_allclose(mask_api.toBbox(rle), ann["bbox"])
+        stem = Path(files[ann["image_id"]]).stem
+        masks = cv2.imread(str(reference / "masks" / "train" / f"{stem}.png"), cv2.IMREAD_UNCHANGED)
+        decoded = mask_api.decode(rle).astype(bool)
+        values = np.unique(masks[decoded])
+        assert len(values) == 1 and values[0] > 0  # one instance, all of it
+        assert decoded.sum() == (masks == values[0]).sum()
+
+
+def test_a_copied_dataset_reads_its_own_images(reference: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from twin.detect.data import load_data_yaml
+
+    copy = tmp_path / "copy"
+    shutil.copytree(reference, copy)
+    spec = load_data_yaml(copy / "data.yaml")
+    assert spec.root == copy
+    assert all(Path(p).is_relative_to(copy) for s in spec.splits for p in spec.images(s))
+
+
 def test_saved_predictions_load_against_the_datasets_own_coco_file(reference: Path) -> None:
     # the ids of eval's predictions are those of coco_{split}.json, so COCO tools take them unchanged
     from faster_coco_eval import COCO
@@ -324,3 +352,25 @@ def test_saved_predictions_load_against_the_datasets_own_coco_file(reference: Pa
     coco = COCO(str(reference / f"coco_{split}.json"))
     loaded = coco.loadRes(result.predictions)  # raises on an id the file does not hold
     assert len(loaded.getAnnIds()) == len(result.predictions)
+
+
+def test_twin_eval_gives_pycocotools_numbers_on_the_datasets_coco_file(reference: Path) -> None:
+    # twin's COCO numbers are COCOeval's on the dataset's own file: same ids, same areas, same size buckets
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    from twin.detect.data import DetectionDataset, load_data_yaml
+    from twin.detect.evaluate import evaluate, open_for_eval
+
+    spec = load_data_yaml(reference / "data.yaml")
+    model = open_for_eval(imgsz=320)  # the shipped detector: real detections, some right, some wrong
+    dataset = DetectionDataset(spec, "train", model.imgsz)
+    result = evaluate(model.forward, dataset, spec.names)
+    assert result.predictions and result.coco["map50"] > 0.1
+    truth = COCO(str(reference / "coco_train.json"))
+    ev = COCOeval(truth, truth.loadRes(result.predictions), "bbox")
+    ev.evaluate()
+    ev.accumulate()
+    ev.summarize()
+    ours = [result.coco[k] for k in ("map", "map50", "map75", "ap_small", "ap_medium", "ap_large")]
+    np.testing.assert_allclose(ours, ev.stats[:6], atol=1e-9)

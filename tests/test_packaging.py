@@ -52,3 +52,13 @@ def test_wheel_carries_the_assets_and_finds_them(tmp_path: Path) -> None:
         timeout=60,
     )
     assert Path(result.stdout.strip()) == tmp_path / "site" / "twin" / "_assets" / "mjcf"
+
+
+def test_one_version_everywhere() -> None:
+    import tomllib
+
+    import twin
+    from twin._version import __version__
+
+    project = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())["project"]
+    assert twin.__version__ == __version__ == project["version"]

@@ -148,4 +148,4 @@ def test_rerun_recording_holds_the_cell_and_the_frame(spread_cell, tmp_path: Pat
     paths = {chunk.entity_path for chunk in RrdReader(path).stream()}
     assert {"/cell/camera", "/cell/camera/rgb", "/cell/camera/depth", "/cell/camera/segmentation"} <= paths
     assert any(p.startswith("/cell/part00_screwdriver") for p in paths)
-    assert any(p.startswith("/cell/gripper_left_finger") for p in paths)
+    assert any(p.startswith("/cell/base/shoulder_link/") and p.endswith("/gripper_left_finger") for p in paths)

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 # Headless rendering by default; must be set before mujoco is first imported.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-__version__ = "0.1.0"
+from twin._version import __version__ as __version__  # re-exported
 
 if TYPE_CHECKING:
     from twin.calib.aruco import MarkerDetector

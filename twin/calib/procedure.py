@@ -123,15 +123,19 @@ def collect_handeye_samples(
     noise: CalibrationNoise = CalibrationNoise(),
     rng: np.random.Generator | None = None,
     move_timeout: float = 15.0,
+    progress: bool = False,
 ) -> HandEyeSamples:
     """Visit every pose through the controller and pair what the robot and the camera report.
 
     ``rng`` draws the simulated noise: needed when ``noise`` has any (corner, robot); None with ideal noise.
+    ``progress`` shows a bar over the poses on stderr.
     """
+    from tqdm import tqdm
+
     rng = _noise_rng(rng, noise)
     detector = MarkerDetector(noise.believed_K(camera.intrinsics.K), marker_length)
     samples = HandEyeSamples(K=detector.K, marker_length=marker_length)
-    for i, pose in enumerate(poses):
+    for i, pose in enumerate(tqdm(poses, desc="hand-eye poses", unit="pose", disable=not progress)):
         controller.move_joints(pose.q)
         if not controller.wait_until_reached(move_timeout):
             samples.rejected.append((i, f"the arm did not reach the pose within {move_timeout} s"))

@@ -17,7 +17,7 @@ from twin.seeds import rng_for
 __all__ = ["CELL_NAME", "NinePointResult", "calibrate_handeye_sim", "calibrate_ninepoint_sim"]
 
 
-def calibrate_handeye_sim(*, poses: int = 12, method: str = "REFINED", seed: int, noise=None):
+def calibrate_handeye_sim(*, poses: int = 12, method: str = "REFINED", seed: int, noise=None, progress: bool = False):
     """Hand-eye calibration of the simulated cell (empty table) through the Controller and Camera.
 
     Args:
@@ -26,6 +26,7 @@ def calibrate_handeye_sim(*, poses: int = 12, method: str = "REFINED", seed: int
         seed: Seed of the pose planner and of the noise (twin.seeds: both draw from its root stream, as the
             calibrations made so far did).
         noise: A :class:`twin.calib.procedure.CalibrationNoise` (default: none).
+        progress: A bar over the poses on stderr.
 
     Returns:
         (record, samples, results, T_truth): the CalibrationRecord of ``method``, the samples, every
@@ -58,6 +59,7 @@ def calibrate_handeye_sim(*, poses: int = 12, method: str = "REFINED", seed: int
             marker_length=length,
             noise=noise,
             rng=rng_for(seed),  # the planner's root stream again: kept, the calibrations made so far used it
+            progress=progress,
         )
         results = run_handeye(samples)
         controller.home()
@@ -130,6 +132,7 @@ def calibrate_ninepoint_sim(
         board_yaw: Board rotation [rad].
         seed: Seed of the noise (twin.seeds: its root stream).
         noise: A :class:`twin.calib.procedure.CalibrationNoise` (default: none).
+        progress: A bar over the poses on stderr.
     """
     from twin.calib.board import circle_centres, compile_cell_with_board
     from twin.calib.procedure import CalibrationNoise, nine_point

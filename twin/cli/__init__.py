@@ -13,6 +13,7 @@ import json
 import sys
 from collections.abc import Sequence
 
+from twin._version import __version__
 from twin.errors import TwinError
 
 #: Modules that add subcommands, in the order ``twin --help`` lists them: each has ``register(subparsers)``
@@ -29,8 +30,13 @@ COMMAND_MODULES: tuple[str, ...] = (
 )
 
 
+#: ``--json -``: the summary document goes to stdout (and the readable summary is left out).
+STDOUT = "-"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="twin", description="Digital twin of a vision-guided robotic sorting cell.")
+    parser.add_argument("--version", action="version", version=f"twin {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in COMMAND_MODULES:
         importlib.import_module(module).register(sub)
@@ -42,15 +48,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     from twin.fileio import check_output_file, write_output_json  # here: cv2 would slow `twin --help`
 
+    to_stdout = str(getattr(args, "json", None)) == STDOUT
     try:
-        if getattr(args, "json", None) is not None:
+        if getattr(args, "json", None) is not None and not to_stdout:
             check_output_file(args.json)  # before the work, not after it (every command has --json)
         summary = args.func(args)
-        if args.json:
+        if args.json and not to_stdout:
             write_output_json(args.json, summary)
     except TwinError as exc:
         print(f"twin {args.command}: error: {exc}", file=sys.stderr)
         return 2
     text = getattr(args, "summary_text", None)  # commands with a readable summary; --json has the figures
-    print(text(summary) if text else json.dumps(summary, indent=2))
+    if to_stdout or not text:  # one JSON document on stdout, nothing else there
+        print(json.dumps(summary, indent=2))
+    else:
+        print(text(summary))
     return 0

@@ -3,7 +3,25 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Callable
+
+
+def add_progress_flag(p: argparse.ArgumentParser) -> None:
+    """``--progress`` / ``--no-progress``: progress on stderr; by default only when stderr is a terminal, so
+    that a log file or a pipe gets no bar updates."""
+    p.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="show progress on stderr (default: when stderr is a terminal)",
+    )
+
+
+def show_progress(args: argparse.Namespace) -> bool:
+    """Whether a command shows progress (see :func:`add_progress_flag`)."""
+    chosen = getattr(args, "progress", None)
+    return sys.stderr.isatty() if chosen is None else bool(chosen)
 
 
 def whole_number(text: str) -> int:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from twin.cli.args import random_seed
+from twin.cli.args import add_progress_flag, random_seed, show_progress
 
 
 def _noise(args: argparse.Namespace):
@@ -35,7 +35,7 @@ def cmd_handeye(args: argparse.Namespace) -> dict:
 
     _check_out(args)
     record, samples, results, T_truth = calibrate_handeye_sim(
-        poses=args.poses, method=args.method, seed=args.seed, noise=_noise(args)
+        poses=args.poses, method=args.method, seed=args.seed, noise=_noise(args), progress=show_progress(args)
     )
     save_calibration(args.out, record, force=args.force)
     if args.rerun:
@@ -87,7 +87,8 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--robot-noise-deg", type=float, default=0.0, help="robot repeatability, rotation [deg]")
     p.add_argument("--focal-error", type=float, default=0.0, help="relative focal length error of the intrinsics")
     p.add_argument("--principal-error", type=float, default=0.0, metavar="PX", help="principal point error [px]")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here (- : stdout)")
+    add_progress_flag(p)
 
 
 def register(sub: argparse._SubParsersAction) -> None:

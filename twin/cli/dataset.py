@@ -1,11 +1,12 @@
-"""``twin dataset`` (generate or resume), ``twin dataset stats DIR`` and ``twin dataset merge``."""
+"""``twin dataset`` (generate or resume; ``--bop`` also exports BOP), ``twin dataset stats DIR``,
+``twin dataset merge`` and ``twin dataset bop DIR``."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
-from twin.cli.args import random_seed, whole_number
+from twin.cli.args import add_progress_flag, random_seed, show_progress, whole_number
 from twin.errors import ConfigError
 from twin.scene.catalog import PART_CLASSES
 from twin.scene.randomize import RANDOMIZERS
@@ -39,13 +40,19 @@ def cmd_generate(args: argparse.Namespace) -> dict:
         min_visible_fraction=args.min_visible,
         min_pixels=args.min_pixels,
         min_box_side=args.min_box_side,
-        depth=args.depth,
-        masks=args.masks,
+        depth=args.depth or args.bop,  # --bop implies --depth --masks: BOP needs both
+        masks=args.masks or args.bop,
         image_format=args.image_format,
         randomization=randomization,
     )
     shard = parse_shard(args.shard) if args.shard else None
-    summary = generate_dataset(args.out, config, workers=args.workers, shard=shard, progress=not args.no_progress)
+    if args.bop and shard:
+        raise ConfigError("--bop exports a whole dataset, not a shard; merge the shards, then 'twin dataset bop DIR'")
+    summary = generate_dataset(args.out, config, workers=args.workers, shard=shard, progress=show_progress(args))
+    if args.bop and summary["complete"]:
+        from twin.data.bop import export_bop
+
+        summary["bop"] = export_bop(args.out, Path(args.out) / "bop", progress=show_progress(args))
     if args.rerun and summary["complete"]:
         from twin.viz.dataset import log_dataset_sample
 
@@ -80,8 +87,15 @@ def cmd_merge(args: argparse.Namespace) -> dict:
     return merge_shards(args.shards, args.out)
 
 
+def cmd_bop(args: argparse.Namespace) -> dict:
+    from twin.data.bop import export_bop
+
+    out = args.out if args.out is not None else Path(args.dir) / "bop"
+    return export_bop(args.dir, out, progress=show_progress(args))
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
-    """Add ``twin dataset`` and its ``stats`` and ``merge`` subcommands."""
+    """Add ``twin dataset`` and its ``stats``, ``merge`` and ``bop`` subcommands."""
     p = subparsers.add_parser(
         "dataset",
         help="generate a synthetic detection dataset (YOLO + data.yaml + COCO + poses); stats; merge shards",
@@ -124,21 +138,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--image-format", choices=("png", "jpg"), default="png", help="png (lossless, default) or jpg (fast, small)"
     )
     p.add_argument("--masks", action="store_true", help="also write 16-bit instance masks (instance index + 1)")
+    p.add_argument("--bop", action="store_true", help="then export DIR/bop in the BOP format (implies --depth --masks)")
     p.add_argument("--rerun", type=Path, metavar="FILE", help="log a sample of images with their boxes to an .rrd")
     p.add_argument("--rerun-count", type=whole_number, default=16, help="images in the rerun sample (default 16)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write the summary here")
+    add_progress_flag(p)
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the summary here (- : stdout)")
     p.set_defaults(func=cmd_generate)
-    sub = p.add_subparsers(dest="dataset_command", metavar="{stats,merge}")
+    sub = p.add_subparsers(dest="dataset_command", metavar="{stats,merge,bop}")
 
     s = sub.add_parser("stats", help="class counts, box sizes and centres as JSON and PNG plots")
     s.add_argument("dir", type=Path, help="dataset folder")
     s.add_argument("--out", type=Path, help="folder for stats.json and the plots (default DIR/stats)")
-    s.add_argument("--json", type=Path, metavar="FILE", help="also write the summary here")
+    s.add_argument("--json", type=Path, metavar="FILE", help="also write the summary here (- : stdout)")
     s.set_defaults(func=cmd_stats)
 
     m = sub.add_parser("merge", help="merge shard folders (--shard I/N runs) into one dataset")
     m.add_argument("shards", type=Path, nargs="+", help="shard folders of one dataset")
     m.add_argument("--out", type=Path, required=True, help="merged dataset folder (new or a partial merge)")
-    m.add_argument("--json", type=Path, metavar="FILE", help="also write the summary here")
+    m.add_argument("--json", type=Path, metavar="FILE", help="also write the summary here (- : stdout)")
     m.set_defaults(func=cmd_merge)
+
+    b = sub.add_parser("bop", help="export a dataset made with --depth --masks in the BOP format (6D poses, models)")
+    b.add_argument("dir", type=Path, help="dataset folder")
+    b.add_argument("--out", type=Path, help="BOP dataset folder (default DIR/bop): new, empty or an earlier export")
+    add_progress_flag(b)
+    b.add_argument("--json", type=Path, metavar="FILE", help="also write the summary here (- : stdout)")
+    b.set_defaults(func=cmd_bop)

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-from twin.cli.args import fraction, int_at_least, random_seed
+from twin.cli.args import add_progress_flag, fraction, int_at_least, random_seed, show_progress
 from twin.detect import SHIPPED_WEIGHTS
+from twin.detect.config import LAYOUTS as ONNX_LAYOUTS
 from twin.errors import ConfigError
 
 _positive = int_at_least(1)
@@ -41,7 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--resume",
         action="store_true",
-        help="continue OUT/weights/last.pt where it stopped (with its saved settings; --epochs may set a new total)",
+        help="continue OUT/weights/last.pt where it stopped, with its saved settings but for how this machine runs "
+        "it (--device, --bf16/--no-bf16, --workers, --eval-every; saved bf16 becomes float32 on a CPU without "
+        "native bf16); --epochs may set a new total",
     )
     p.add_argument(
         "--resume-from",
@@ -83,8 +87,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit-train", type=_positive, help="use only the first N training images")
     p.add_argument("--limit-val", type=_positive, help="use only the first N validation images")
     p.add_argument("--eval-every", type=_positive, help="validate every N epochs (default 1)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    add_progress_flag(p)
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here (- : stdout)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser(
@@ -105,7 +109,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--save-predictions", type=Path, metavar="FILE", help="write COCO-format detections (JSON)")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write PR curve and confusion matrix PNGs here")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here (- : stdout)")
+    add_progress_flag(p)
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser(
@@ -121,7 +126,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--imgsz", type=_positive, help="letterbox size in px (default: the checkpoint's)")
     p.add_argument("--save-vis", type=Path, metavar="DIR", help="write images with the detections drawn here")
     p.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here (- : stdout)")
     p.set_defaults(func=cmd_detect)
 
     p = sub.add_parser(
@@ -134,12 +139,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help=_weights_help())
     p.add_argument("--out", type=Path, required=True, help="ONNX file to write")
     p.add_argument("--imgsz", type=_positive, help="trace size in px (default: the checkpoint's)")
+    p.add_argument(
+        "--layout",
+        choices=ONNX_LAYOUTS,
+        default="ultralytics",
+        help="raw output layout: ultralytics (default: (B, 4+nc, N), what ultralytics' YOLO() decodes) or yolov5 "
+        "((B, N, 5+nc) with objectness, YOLOv5's own); twin reads both",
+    )
     p.add_argument("--int8", action="store_true", help="write an int8-quantized model (needs --calib-data)")
     p.add_argument("--calib-data", type=Path, metavar="DATA_YAML", help="data.yaml whose train images calibrate int8")
     p.add_argument(
         "--calib-images", type=_positive, default=64, help="calibration images, spread over the split (default 64)"
     )
-    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here (- : stdout)")
     p.set_defaults(func=cmd_export)
 
 
@@ -175,16 +187,26 @@ def cmd_train(args: argparse.Namespace) -> dict:
         raise ConfigError(f"--imgsz must be a multiple of 32 px, got {settings['imgsz']}")
     if args.resume_from is not None and not args.resume:
         raise ConfigError("--resume-from continues a run: add --resume")
-    if args.resume:  # the run's saved settings apply (data and out from this command); --epochs may change its length
+    if args.resume:  # the run's saved settings apply (data and out from this command, and how this machine
+        # runs the steps); --epochs may change its length
+        from twin.detect.train import MACHINE_SETTINGS
+
         return train(
             TrainConfig(**settings),
             resume=True,
-            progress=not args.no_progress,
+            progress=show_progress(args),
+            log=_log,
             epochs=args.epochs,
             resume_from=args.resume_from,
             pack=args.pack,
+            machine={k: flags[k] for k in MACHINE_SETTINGS if flags.get(k) is not None},
         )
-    return train(TrainConfig(**settings), progress=not args.no_progress, pack=args.pack)
+    return train(TrainConfig(**settings), progress=show_progress(args), log=_log, pack=args.pack)
+
+
+def _log(line: str) -> None:
+    """Training's per-epoch lines go to stderr: stdout holds the one summary document."""
+    print(line, file=sys.stderr, flush=True)
 
 
 def cmd_eval(args: argparse.Namespace) -> dict:
@@ -196,7 +218,9 @@ def cmd_eval(args: argparse.Namespace) -> dict:
     model = open_for_eval(args.weights, onnx=args.onnx, imgsz=args.imgsz, device=args.device)
     model.check_classes(spec.names, args.data)
     dataset = DetectionDataset(spec, args.split, model.imgsz, augment=False, limit=args.limit)
-    result = evaluate(model.forward, dataset, model.names, batch_size=args.batch, device=model.device)
+    result = evaluate(
+        model.forward, dataset, model.names, batch_size=args.batch, device=model.device, progress=show_progress(args)
+    )
     summary = {
         "command": "eval",
         ("onnx" if model.onnx else "weights"): model.source,
@@ -256,7 +280,7 @@ def cmd_export(args: argparse.Namespace) -> dict:
     if not args.int8 and args.calib_data is not None:
         raise ConfigError("--calib-data only calibrates an int8 export; add --int8 or leave it out")
     if not args.int8:
-        path = export_onnx(args.weights, args.out, imgsz=args.imgsz)
+        path = export_onnx(args.weights, args.out, imgsz=args.imgsz, layout=args.layout)
         return {"command": "export", "weights": str(args.weights), "onnx": str(path), "bytes": path.stat().st_size}
     if args.calib_data is None:
         raise ConfigError("--int8 needs --calib-data DATA_YAML (its train images calibrate the activation ranges)")
@@ -265,7 +289,7 @@ def cmd_export(args: argparse.Namespace) -> dict:
         raise ConfigError(f"the train split of {args.calib_data} has no images to calibrate int8 with")
     calib = calibration_subset(images, args.calib_images)
     with tempfile.TemporaryDirectory() as tmp:
-        fp32 = export_onnx(args.weights, Path(tmp) / "fp32.onnx", imgsz=args.imgsz)
+        fp32 = export_onnx(args.weights, Path(tmp) / "fp32.onnx", imgsz=args.imgsz, layout=args.layout)
         path = quantize_onnx(fp32, args.out, calib)
     return {
         "command": "export",

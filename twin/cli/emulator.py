@@ -89,7 +89,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--duration", type=_positive_number, default=None, help="stop after this many seconds (default: Ctrl-C)"
     )
-    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here (- : stdout)")
     p.set_defaults(func=cmd_emulator)
 
 

@@ -55,7 +55,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="fraction of the joint speed limits (default 1)")
     p.add_argument("--timeout", type=float, default=20.0, help="longest wait for the arm [s] (default 20)")
     p.add_argument("--rerun", type=Path, metavar="FILE", help="log target, planned and executed motion to this .rrd")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here (- : stdout)")
     p.set_defaults(func=cmd_move)
 
 

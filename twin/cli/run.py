@@ -8,7 +8,7 @@ import signal
 import sys
 from pathlib import Path
 
-from twin.cli.args import fraction, int_at_least, random_seed
+from twin.cli.args import add_progress_flag, fraction, int_at_least, random_seed, show_progress
 
 #: Camera choices of `twin run`.
 CAMERAS = ("sim", "realsense")
@@ -131,6 +131,25 @@ def _summary_text(summary: dict) -> str:
     return format_summary(summary) + (f"\nWritten:\n{files}" if files else "")
 
 
+def _recording(args, app_id: str, output: _Output, files: list[Path]):
+    """The episode's rerun recording: to the --rerun file, shown live with --view (None: neither)."""
+    if not (args.rerun or args.view):
+        return None
+    path = output.path(args.rerun) if args.rerun else None
+    if args.rerun:
+        files.append(Path(args.rerun))
+    if not args.view:
+        from twin.viz import start_recording
+
+        return start_recording(app_id, path=path)
+    from twin.viz import start_live
+
+    live = start_live(app_id, path=path)  # native viewer with a display, else a web viewer served here
+    saved = f" (also saved to {args.rerun})" if args.rerun else ""
+    print(f"twin: {live.describe()}{saved}", file=sys.stderr)
+    return live.rec
+
+
 def _sim_episode(args, detector, calibration: Path, backend: str, title: str, output: _Output) -> dict:
     """One episode on the simulated table, on any backend that can drive it (sim; serial against the emulator)."""
     from twin.cell.report import FrameKeeper, ProgressPrinter, summarise
@@ -140,12 +159,7 @@ def _sim_episode(args, detector, calibration: Path, backend: str, title: str, ou
     classes = list(args.classes) if args.classes else random_classes(args.seed, args.parts or 6, args.parts or 12)
     keeper = FrameKeeper()
     files: list[Path] = []
-    rec = None
-    if args.rerun:
-        from twin.viz import start_recording
-
-        rec = start_recording(f"twin_{title.split()[1]}", path=output.path(args.rerun))
-        files.append(Path(args.rerun))
+    rec = _recording(args, f"twin_{title.split()[1]}", output, files)
 
     def make_observers(sim, perception):
         if rec is None:
@@ -165,9 +179,10 @@ def _sim_episode(args, detector, calibration: Path, backend: str, title: str, ou
                 config=_config(args),
                 backend=backend,
                 time_scale=getattr(args, "time_scale", 1.0),  # `twin demo` has no emulator
-                observers=[keeper, ProgressPrinter()],
+                observers=[keeper, *([ProgressPrinter()] if show_progress(args) else [])],
                 make_observers=make_observers,
                 on_ready=register,
+                piled=args.piled,
             )
         except TwinError:
             _save_partial(args, keeper, files, title, output)  # what the episode did before it failed
@@ -258,18 +273,16 @@ def _real_episode(args, detector, layout, output: _Output) -> dict:
     layout = layout if layout is not None else sim_layout()
     keeper = FrameKeeper()
     files: list[Path] = []
-    observers = [keeper, ProgressPrinter()]
+    observers = [keeper, *([ProgressPrinter()] if show_progress(args) else [])]
     rec = None
     controller = make_controller(args.backend, port=args.port)
     with RealSenseCamera() as camera, controller, _stop_on_interrupt() as register:
         perception = load_perception(args.calibration, camera, layout.table_height)
-        if args.rerun:
-            from twin.viz import start_recording
+        rec = _recording(args, "twin_run", output, files)
+        if rec is not None:
             from twin.viz.sort import SortLogger
 
-            rec = start_recording("twin_run", path=output.path(args.rerun))
             observers.append(SortLogger(rec, perception.converter.T_base_camera))
-            files.append(Path(args.rerun))
         cell = SortingCell(controller, camera, detector, perception, layout, _config(args), observers=observers)
         register(cell)
         try:
@@ -285,6 +298,7 @@ def _real_episode(args, detector, layout, output: _Output) -> dict:
 
 
 def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
+    from twin.cell.config import CellConfig
     from twin.scene.catalog import PART_CLASSES
 
     p.add_argument("--seed", type=random_seed, default=0, help="seed of the random table (simulated cell; 0..2**32-1)")
@@ -292,15 +306,24 @@ def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
         "--parts", type=int_at_least(1), help="number of parts on the simulated table (default: random 6..12)"
     )
     p.add_argument("--classes", nargs="+", choices=PART_CLASSES, metavar="CLASS", help="exact parts to lay out")
+    p.add_argument(
+        "--piled", action="store_true", help="a dense table: parts may rest on each other (more than lie side by side)"
+    )
+    add_progress_flag(p)  # one line per pick attempt
     p.add_argument("--weights", type=Path, help="detector checkpoint (default: the shipped YOLOv5s-I)")
+    defaults = CellConfig()  # the help quotes the code's own defaults
+    higher = ", ".join(f"{c.replace('_', ' ')} {v:g}" for c, v in sorted(defaults.class_confidence.items()))
     p.add_argument(
         "--pick-confidence",
         type=fraction,
-        help="lowest detection score sorted by its class (default 0.6, higher for the tee valve 0.7, flange "
-        "0.75, valve 0.7; below, parts are set aside and looked at again)",
+        help=f"lowest detection score sorted by its class (default {defaults.pick_confidence:g}"
+        + (f"; higher for the {higher}" if higher else "")
+        + "; below, parts are set aside and looked at again)",
     )
-    p.add_argument("--grip-force", type=float, help="squeeze force per finger [N] (default 40)")
-    p.add_argument("--max-picks", type=int_at_least(1), help="pick attempts before stopping (default 60)")
+    p.add_argument("--grip-force", type=float, help=f"squeeze force per finger [N] (default {defaults.grip_force:g})")
+    p.add_argument(
+        "--max-picks", type=int_at_least(1), help=f"pick attempts before stopping (default {defaults.max_picks})"
+    )
     p.add_argument(
         "--cell-config",
         type=Path,
@@ -315,7 +338,13 @@ def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
         help=f"folder for report.md, first.png, last.png (default {out_default})",
     )
     p.add_argument("--rerun", type=Path, metavar="FILE", help="rerun recording of the episode (.rrd)")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write the machine-readable summary here")
+    p.add_argument(
+        "--view",
+        action="store_true",
+        help="watch the cell live in a rerun viewer: a viewer window when DISPLAY/WAYLAND_DISPLAY is set, else "
+        "a web viewer served from here (its URL is printed); with --rerun the recording is also saved",
+    )
+    p.add_argument("--json", type=Path, metavar="FILE", help="write the machine-readable summary here (- : stdout)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

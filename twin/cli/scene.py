@@ -81,5 +81,5 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--depth-noise", action="store_true", help="apply the D435 depth noise model")
     p.add_argument("--rerun", type=Path, metavar="FILE", help="also log the cell and the frame to this .rrd file")
     p.add_argument("--viewer", action="store_true", help="also stream to a live rerun viewer")
-    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here")
+    p.add_argument("--json", type=Path, metavar="FILE", help="write a machine-readable summary here (- : stdout)")
     p.set_defaults(func=cmd_scene)

@@ -155,7 +155,7 @@ def generate_dataset(
         "complete": missing == 0,
     }
     if missing == 0 and shard is None:
-        summary["splits"] = write_final_files(out, splits)
+        summary["splits"] = write_final_files(out, splits, config.masks)
         summary["data_yaml"] = str(out / "data.yaml")
     return summary
 

@@ -8,8 +8,8 @@ DIR/labels/{split}/NNNNNN.txt YOLO: class cx cy w h (normalised), one line per l
 DIR/depth/{split}/NNNNNN.png  16-bit depth [mm] (with --depth)
 DIR/masks/{split}/NNNNNN.png  16-bit instance masks: instance index + 1 (with --masks)
 DIR/gt/NNNNNN.json            ground truth: K, T_base_camera, every instance (labelled or not)
-DIR/coco_{split}.json         COCO detection annotations of the split
-DIR/data.yaml                 ultralytics: path, train, val, test, nc, names
+DIR/coco_{split}.json         COCO detection annotations of the split (category ids 1..6; RLE masks with --masks)
+DIR/data.yaml                 ultralytics: train, val, test, nc, names (no path: the file's own folder)
 ```
 An image is finished when its ``gt`` file exists: it is written last, after the image, depth and
 label files, each of which is written to a temporary name and renamed.
@@ -201,46 +201,78 @@ def read_gt(root: Path, index: int) -> dict:
         raise OutputError(f"ground-truth file {path} is unreadable ({exc}); delete it and resume") from exc
 
 
-def coco_split(root: Path, indices: Iterable[int]) -> dict:
-    """COCO detection dict of the given images: labelled instances only, category id = class id (0-based),
-    bbox [x, y, w, h] of the visible mask, area = visible pixel count."""
+#: COCO category id of class id 0 (YOLO labels count classes from 0, COCO files from 1, as COCO's own do).
+COCO_FIRST_CATEGORY_ID = 1
+
+
+def coco_categories(names: Sequence[str] = PART_CLASSES) -> list[dict]:
+    """COCO categories of the classes: id = class id + COCO_FIRST_CATEGORY_ID."""
+    return [{"id": i + COCO_FIRST_CATEGORY_ID, "name": n, "supercategory": "part"} for i, n in enumerate(names)]
+
+
+def _rle(mask: np.ndarray) -> dict:
+    """COCO run-length encoding of a boolean (H, W) mask (pycocotools' mask API), counts as text for JSON."""
+    from pycocotools import mask as mask_api
+
+    rle = mask_api.encode(np.asfortranarray(mask.astype(np.uint8)))
+    return {"size": [int(v) for v in rle["size"]], "counts": rle["counts"].decode("ascii")}
+
+
+def coco_split(root: Path, indices: Iterable[int], masks: bool = False) -> dict:
+    """COCO detection dict of the given images: labelled instances only, category id = class id +
+    COCO_FIRST_CATEGORY_ID, bbox [x, y, w, h] of the visible mask in pixel edges (a box around pixels 0..9 is
+    x 0, w 10), area = visible pixel count (COCO's definition: the area of the annotation's mask, which the
+    AP size buckets use). With ``masks`` (a dataset made with --masks) every annotation also has its visible
+    mask as RLE ``segmentation``, whose area equals ``area``."""
     images: list[dict] = []
     annotations: list[dict] = []
     for index in sorted(indices):
         gt = read_gt(root, index)
         images.append({"id": index, "file_name": gt["image"], "width": gt["width"], "height": gt["height"]})
-        for inst in gt["instances"]:
-            if inst["labelled"]:
-                annotations.append(
-                    {
-                        "id": len(annotations) + 1,
-                        "image_id": index,
-                        "category_id": inst["class_id"],
-                        "bbox": inst["bbox_xywh"],
-                        "area": inst["visible_pixels"],
-                        "iscrowd": 0,
-                    }
+        instance_masks = None
+        if masks:
+            path = mask_path(root, gt["split"], index)
+            instance_masks = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+            if instance_masks is None:
+                raise OutputError(
+                    f"instance mask {path} is missing or unreadable; delete {gt_path(root, index)} and resume"
                 )
-    categories = [{"id": i, "name": name, "supercategory": "part"} for i, name in enumerate(PART_CLASSES)]
+        for inst in gt["instances"]:
+            if not inst["labelled"]:
+                continue
+            ann = {
+                "id": len(annotations) + 1,
+                "image_id": index,
+                "category_id": inst["class_id"] + COCO_FIRST_CATEGORY_ID,
+                "bbox": inst["bbox_xywh"],
+                "area": inst["visible_pixels"],
+                "iscrowd": 0,
+            }
+            if instance_masks is not None:
+                ann["segmentation"] = _rle(instance_masks == inst["instance"] + 1)
+            annotations.append(ann)
     return {
         "info": {"description": "twin synthetic sorting-cell dataset"},
         "images": images,
         "annotations": annotations,
-        "categories": categories,
+        "categories": coco_categories(),
     }
 
 
-def write_final_files(root: Path, splits: Sequence[str]) -> dict[str, int]:
-    """Write coco_{split}.json for every split and data.yaml; returns the image count per split."""
+def write_final_files(root: Path, splits: Sequence[str], masks: bool = False) -> dict[str, int]:
+    """Write coco_{split}.json for every split (with RLE segmentations when ``masks``) and data.yaml; returns
+    the image count per split.
+
+    data.yaml names no ``path``: ultralytics and twin then both read the folder the file is in, so a copied or
+    moved dataset reads its own images (an absolute path would silently point at the original)."""
     root = Path(root)
     by_split: dict[str, list[int]] = {s: [] for s in SPLITS}
     for index, split in enumerate(splits):
         by_split[split].append(index)
     for split, indices in by_split.items():
-        coco = coco_split(root, indices)
+        coco = coco_split(root, indices, masks)
         write_file(root / f"coco_{split}.json", (json.dumps(coco, separators=(",", ":")) + "\n").encode())
     data = {
-        "path": str(root.resolve()),
         "train": "images/train",
         "val": "images/val",
         "test": "images/test",

@@ -79,7 +79,7 @@ def merge_shards(shards: Sequence[Path], out: Path) -> dict:
             read_gt(s, index)  # a readable gt file, or a clear error
             _copy(gt_path(s, index), gt_path(out, index))
             copied += 1
-    counts = write_final_files(out, splits)
+    counts = write_final_files(out, splits, config.masks)
     return {
         "command": "dataset merge",
         "out": str(out),

@@ -80,3 +80,10 @@ class ModelConfig:
 
 #: Optimisers `twin train` offers (Adam is the paper's).
 OPTIMIZERS: tuple[str, ...] = ("adam", "sgd")
+
+
+#: Raw output layouts of an ONNX export (twin.detect.export; here so that the CLI lists them without torch).
+#: "yolov5": ``(B, N, 5 + nc)`` = (cx, cy, w, h [px], objectness, class
+#: probabilities), what YOLOv5 v7.0 exports and twin always wrote. "ultralytics": ``(B, 4 + nc, N)`` =
+#: (cx, cy, w, h [px], objectness x class probability), the YOLOv8-style head the ultralytics package decodes.
+LAYOUTS = ("yolov5", "ultralytics")

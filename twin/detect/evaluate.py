@@ -81,36 +81,68 @@ def _labels_pixels(labels: np.ndarray, w: int, h: int) -> np.ndarray:
     return out
 
 
-@torch.no_grad()
-def dataset_image_ids(paths: list) -> list[int]:
-    """COCO image ids of a split's images: those of the dataset's own ``coco_{split}.json``.
+@dataclass(frozen=True)
+class CocoTruth:
+    """What a split's own COCO file says about its images (see :func:`dataset_coco_truth`).
+
+    Attributes:
+        image_ids: COCO image id of each image of the split, in the dataset's order.
+        category_ids: COCO category id of each class index.
+        annotations: The file's annotations of these images (their ``area`` decides the AP size buckets),
+            or None when there is no COCO file: then the YOLO labels are the truth, with box areas.
+    """
+
+    image_ids: list[int]
+    category_ids: list[int]
+    annotations: list[dict] | None
+
+
+def _coco_file(paths: list) -> Path | None:
+    first = Path(paths[0])
+    return first.parents[2] / f"coco_{first.parent.name}.json" if len(first.parents) > 2 else None
+
+
+def dataset_coco_truth(paths: list, names: tuple[str, ...]) -> CocoTruth:
+    """The COCO ground truth of a split's images: that of the dataset's own ``coco_{split}.json``.
 
     Images live at ``ROOT/images/SPLIT/NAME``; the COCO file ``ROOT/coco_SPLIT.json`` (written by ``twin
-    dataset``) names them ``images/SPLIT/NAME``. Predictions carrying these ids load against that file in
-    pycocotools / faster-coco-eval unchanged. Without the file (or if it lacks an image), the ids are the
-    split indices 0..N-1.
+    dataset``) names them ``images/SPLIT/NAME``. Predictions carrying its image and category ids load against
+    that file in pycocotools / faster-coco-eval unchanged, and twin's COCO numbers are those tools' numbers
+    on the file. Without a readable file that holds every image and class, the ids are the split indices
+    0..N-1 and class index + 1, and the truth is the YOLO labels.
     """
     import json
 
-    if not paths:
-        return []
-    first = Path(paths[0])
-    coco_file = first.parents[2] / f"coco_{first.parent.name}.json" if len(first.parents) > 2 else None
+    from twin.data.layout import COCO_FIRST_CATEGORY_ID
+
+    fallback = CocoTruth(list(range(len(paths))), [i + COCO_FIRST_CATEGORY_ID for i in range(len(names))], None)
+    coco_file = _coco_file(paths) if paths else None
     if coco_file is None or not coco_file.is_file():
-        return list(range(len(paths)))
+        return fallback
     try:
         doc = json.loads(coco_file.read_text())
         by_name = {str(im["file_name"]): int(im["id"]) for im in doc["images"]}
+        category_of = {str(c["name"]): int(c["id"]) for c in doc["categories"]}
+        annotations = list(doc["annotations"])
     except (ValueError, KeyError, TypeError, UnicodeDecodeError):
-        return list(range(len(paths)))
+        return fallback
     ids = []
     for p in paths:
         p = Path(p)
         key = f"{p.parents[1].name}/{p.parent.name}/{p.name}"
         if key not in by_name:
-            return list(range(len(paths)))
+            return fallback
         ids.append(by_name[key])
-    return ids
+    if any(n not in category_of for n in names):
+        return fallback
+    wanted = set(ids)
+    return CocoTruth(ids, [category_of[n] for n in names], [a for a in annotations if a.get("image_id") in wanted])
+
+
+def dataset_image_ids(paths: list) -> list[int]:
+    """COCO image ids of a split's images: those of the dataset's own ``coco_{split}.json``, or the split
+    indices 0..N-1 without it (see :func:`dataset_coco_truth`)."""
+    return dataset_coco_truth(paths, ()).image_ids
 
 
 def evaluate(
@@ -123,6 +155,7 @@ def evaluate(
     max_det: int = 300,
     bf16: bool = False,
     device: str | torch.device = "cpu",
+    progress: bool = False,
 ) -> EvalResult:
     """Run ``model`` over ``dataset`` (letterboxed, no augmentation) and score it in original pixels.
 
@@ -136,13 +169,15 @@ def evaluate(
         conf_threshold, iou_threshold, max_det: YOLOv5 validation NMS settings.
         bf16: CPU/GPU autocast to bfloat16.
         device: Where the model lives.
+        progress: A bar over the batches on stderr.
     """
     module = model if isinstance(model, torch.nn.Module) else None
     was_training = module is not None and module.training
     if module is not None:
         module.eval()
     index = {str(p): i for i, p in enumerate(dataset.paths)}
-    image_ids = dataset_image_ids(dataset.paths)
+    truth = dataset_coco_truth(dataset.paths, names)
+    image_ids, category_ids = truth.image_ids, truth.category_ids
     loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, collate_fn=collate)
     stats_tp: list[np.ndarray] = []
     stats_conf: list[np.ndarray] = []
@@ -155,7 +190,9 @@ def evaluate(
     model_time = 0.0
     device = torch.device(device)
     dtype = torch.bfloat16 if bf16 else torch.float32
-    for imgs, _, paths, shapes0, shapes in loader:
+    from tqdm import tqdm
+
+    for imgs, _, paths, shapes0, shapes in tqdm(loader, desc="twin eval", unit="batch", disable=not progress):
         x = imgs.to(device).float() / 255
         t0 = time.perf_counter()
         ctx = torch.autocast(device.type, dtype=dtype) if bf16 else contextlib.nullcontext()
@@ -182,7 +219,7 @@ def evaluate(
                     {
                         "id": len(annotations) + 1,
                         "image_id": image_ids[i],
-                        "category_id": int(lab[0]),
+                        "category_id": category_ids[int(lab[0])],
                         "bbox": [float(lab[1]), float(lab[2]), float(bw), float(bh)],
                         "area": float(bw * bh),
                         "iscrowd": 0,
@@ -192,7 +229,7 @@ def evaluate(
                 predictions.append(
                     {
                         "image_id": image_ids[i],
-                        "category_id": int(d[5]),
+                        "category_id": category_ids[int(d[5])],
                         "bbox": [
                             round(float(d[0]), 3),
                             round(float(d[1]), 3),
@@ -206,7 +243,10 @@ def evaluate(
         module.train(was_training)
     tp = np.concatenate(stats_tp, 0)
     metrics = ap_per_class(tp, np.concatenate(stats_conf), np.concatenate(stats_cls), np.concatenate(target_cls))
-    coco = coco_eval(images, annotations, predictions, names)
+    # the COCO numbers on the dataset's own file (its areas decide AP small/medium/large), or on the labels
+    coco = coco_eval(
+        images, annotations if truth.annotations is None else truth.annotations, predictions, names, category_ids
+    )
     per_class = {}
     for k, c in enumerate(metrics.classes):
         per_class[names[c]] = {

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -202,7 +203,11 @@ class ConfusionMatrix:
 
 
 def coco_eval(
-    images: list[dict], annotations: list[dict], predictions: list[dict], names: tuple[str, ...]
+    images: list[dict],
+    annotations: list[dict],
+    predictions: list[dict],
+    names: tuple[str, ...],
+    category_ids: Sequence[int] | None = None,
 ) -> dict[str, float | list[float]]:
     """COCO bbox evaluation by faster-coco-eval (the reference implementation).
 
@@ -210,7 +215,8 @@ def coco_eval(
         images: ``{"id", "width", "height", "file_name"}`` per image.
         annotations: ground truth ``{"id", "image_id", "category_id", "bbox": [x, y, w, h], "area", "iscrowd"}``.
         predictions: ``{"image_id", "category_id", "bbox": [x, y, w, h], "score"}``.
-        names: Class names; category id = class index.
+        names: Class names.
+        category_ids: COCO category id of each class (default: the class index).
 
     Returns:
         map, map50, map75, ap_small, ap_medium, ap_large (-1 where a size has no objects) and per-class map.
@@ -220,7 +226,10 @@ def coco_eval(
     gt_doc = {
         "images": images,
         "annotations": annotations,
-        "categories": [{"id": i, "name": n} for i, n in enumerate(names)],
+        "categories": [
+            {"id": int(c), "name": n}
+            for c, n in zip(range(len(names)) if category_ids is None else category_ids, names, strict=True)
+        ],
     }
     with contextlib.redirect_stdout(io.StringIO()):
         gt = COCO(gt_doc)

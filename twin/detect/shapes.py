@@ -67,8 +67,7 @@ def make_shapes_dataset(
                 rows.append(f"{cls} {(x0 + s / 2) / w:.6f} {(y0 + s / 2) / h:.6f} {s / w:.6f} {s / h:.6f}")
             write_png_atomic(root / "images" / split / f"{k:04d}.png", img)
             write_bytes_atomic(root / "labels" / split / f"{k:04d}.txt", ("\n".join(rows) + "\n").encode())
-    doc = {
-        "path": str(root.resolve()),
+    doc = {  # no "path": the folder the file is in, so a copy reads its own images
         "train": "images/train",
         "val": "images/val",
         "test": "images/test",

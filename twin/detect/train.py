@@ -18,6 +18,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -130,6 +131,11 @@ class TrainConfig:
         return cls(**d)
 
 
+#: Settings a resumed run takes from the command line instead of its checkpoint: how this machine runs the
+#: steps, not what is trained (model, data, schedule and augmentation stay the run's own).
+MACHINE_SETTINGS = ("device", "bf16", "channels_last", "workers", "eval_every")
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -162,6 +168,15 @@ def _ddp_env() -> tuple[int, int, int]:
     return int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1)), int(os.environ.get("LOCAL_RANK", 0))
 
 
+def write_args_yaml(out: Path, cfg: TrainConfig) -> None:
+    """The run's settings as a readable ``OUT/args.yaml`` (rewritten on resume: a machine's settings may change)."""
+    import yaml
+
+    from twin.fileio import write_bytes_atomic
+
+    write_bytes_atomic(out / "args.yaml", yaml.safe_dump(cfg.to_dict(), sort_keys=False).encode())
+
+
 def prepare_run_folder(out: Path, resume: bool) -> None:
     """Refuse to overwrite a previous run's weights unless resuming it."""
     weights = out / "weights"
@@ -181,6 +196,7 @@ def train(
     epochs: int | None = None,
     resume_from: str | Path | None = None,
     pack: str | Path | None = None,
+    machine: dict[str, Any] | None = None,
 ) -> dict:
     """Train a detector; returns a summary with the best metrics and the weight paths.
 
@@ -193,6 +209,10 @@ def train(
         resume_from: With ``resume`` and no ``last.pt`` in ``cfg.out`` yet: continue from this checkpoint
             (a packed one from ``pack``, committed at the end of a session, or any ``last.pt``).
         pack: After every epoch also write the packed checkpoint (:func:`pack_checkpoint`) here.
+        machine: With ``resume``, settings of MACHINE_SETTINGS given on this command line, which replace the
+            saved ones (a run continued on another machine). Without a ``bf16`` entry, a run saved with bf16
+            autocast continues in float32 on a CPU that lacks native bf16: emulated there, it is about 10x
+            slower (benchmarks/RESULTS.md, bench_detector_train).
         progress: Show a tqdm bar with the running losses.
         log: Where per-epoch lines go.
     """
@@ -208,6 +228,18 @@ def train(
         if saved.data != cfg.data:
             log(f"resuming on {cfg.data} (the run was started on {saved.data})")
         cfg = dataclasses.replace(saved, data=cfg.data, out=cfg.out)
+        unknown = sorted(set(machine or {}) - set(MACHINE_SETTINGS))
+        if unknown:
+            raise ConfigError(f"a resumed run keeps its {unknown}; only {list(MACHINE_SETTINGS)} may change")
+        cfg = dataclasses.replace(cfg, **(machine or {}))
+        if (
+            cfg.bf16
+            and "bf16" not in (machine or {})
+            and resolve_device(cfg.device).type == "cpu"
+            and not cpu_has_native_bf16()
+        ):
+            log("resuming in float32: the run used bf16 autocast, which this CPU only emulates (--bf16 keeps it)")
+            cfg = dataclasses.replace(cfg, bf16=False)
         if epochs is not None:
             if epochs <= ckpt["epoch"] + 1:
                 raise ConfigError(f"--epochs {epochs} must exceed the {ckpt['epoch'] + 1} epochs {out} has done")
@@ -222,6 +254,7 @@ def train(
             torch.cuda.set_device(device)
     if rank == 0:
         prepare_run_folder(out, resume)
+        write_args_yaml(out, cfg)
     seed_everything(cfg.seed)
     infer_size = cfg.load_size or cfg.imgsz
     mcfg = ModelConfig(names=spec.names, scale=cfg.scale, cbam=cfg.cbam, imgsz=infer_size, width_override=cfg.width)

@@ -3,7 +3,10 @@
 Files: ``rgb.png`` (8-bit RGB), ``depth.png`` (16-bit, millimetres, 0 = no reading),
 ``segmentation.png`` (16-bit instance labels: part instance index + 1, 0 = no part),
 ``camera.json`` (K, width, height, T_base_camera) and ``parts.json`` (one entry per instance:
-instance, class, class_id, T_base_part, bbox of the visible pixels, visible pixel count).
+instance, class, class_id, T_base_part, ``bbox_xywh`` of the visible pixels, visible pixel count).
+
+Boxes are in pixel edges everywhere in twin (this file, the dataset's gt and COCO files): a box around
+pixels 0..9 is x 0, w 10, and x + w is the edge after the last pixel.
 """
 
 from __future__ import annotations
@@ -28,14 +31,15 @@ def depth_to_png16(depth: np.ndarray) -> np.ndarray:
 
 
 def visible_boxes(segmentation: np.ndarray, n_instances: int) -> list[tuple[list[int] | None, int]]:
-    """For each instance: (bbox [x_min, y_min, x_max, y_max] in pixels, inclusive, or None, pixel count)."""
+    """For each instance: (bbox [x, y, w, h] in pixel edges, or None, pixel count)."""
     out: list[tuple[list[int] | None, int]] = []
     for index in range(n_instances):
         ys, xs = np.nonzero(segmentation == index + 1)
         if xs.size == 0:
             out.append((None, 0))
         else:
-            out.append(([int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())], int(xs.size)))
+            x0, y0 = int(xs.min()), int(ys.min())
+            out.append(([x0, y0, int(xs.max()) + 1 - x0, int(ys.max()) + 1 - y0], int(xs.size)))
     return out
 
 
@@ -60,7 +64,7 @@ def write_snapshot(
             "class": cls,
             "class_id": PART_CLASSES.index(cls),
             "T_base_part": np.asarray(T).tolist(),
-            "bbox_xyxy": box,
+            "bbox_xywh": box,
             "visible_pixels": pixels,
         }
         for i, (cls, T, (box, pixels)) in enumerate(zip(part_classes, part_poses, boxes, strict=True))

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import rerun as rr
 
-from twin.viz.cell import start_recording
+from twin.viz.recording import start_recording
 
 
 def _transform(T: np.ndarray) -> rr.Transform3D:

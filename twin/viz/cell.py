@@ -1,26 +1,34 @@
 """Rerun logging of the cell and its camera frames.
 
 Entity layout (base frame = rerun world, z up):
-- ``cell/<body>``: one Transform3D per body (logged over ``sim_time``), and below it the body's
-  visual geoms as static Boxes3D / Cylinders3D / Capsules3D / Ellipsoids3D / Mesh3D.
+- ``cell/<body>/<child>/...``: the MuJoCo body tree (model.body_parentid) as a transform tree: each body
+  under its parent body, with its pose relative to the parent (Transform3D: translation [m], rotation).
+  Bodies without joints keep one static transform; jointed bodies (the arm's links, the fingers, the
+  parts' free joints) are logged over ``sim_time``. Below each body, its visual geoms (and the table
+  top) as static Boxes3D / Cylinders3D / Capsules3D / Ellipsoids3D / Mesh3D in the body frame. The arm is
+  ``cell/base/shoulder_link/.../wrist_3_link/gripper_gripper/gripper_left_finger``; parts and bins
+  are children of the world: ``cell/part00_screwdriver``, ``cell/bin_valve``.
 - ``cell/camera``: the camera pose and Pinhole (OpenCV axes, RDF), with ``rgb``, ``depth``
-  and ``segmentation`` images below it.
+  and ``segmentation`` images below it (the segmentation with its instance label table).
 """
 
 from __future__ import annotations
-
-from pathlib import Path
 
 import mujoco
 import numpy as np
 import rerun as rr
 
 from twin.camera import Frame
-from twin.errors import OutputError
 from twin.sim.cell import SimCell
+from twin.viz.labels import instance_context
+from twin.viz.recording import start_recording
+
+__all__ = ["CellLogger", "body_paths", "start_recording"]
 
 #: Geom group that holds visual geoms (Menagerie convention).
 VISUAL_GROUP = 2
+#: Geom groups drawn: the visual geoms and the background surfaces (group 1: the table top; planes are skipped).
+DRAWN_GROUPS = (1, VISUAL_GROUP)
 _GeomType = mujoco.mjtGeom
 
 
@@ -33,41 +41,52 @@ def _entity(name: str) -> str:
     return name.replace("/", "_") or "world"
 
 
-def start_recording(app_id: str = "twin", *, path: Path | None = None, spawn: bool = False) -> rr.RecordingStream:
-    """A recording that goes to an .rrd file (``path``) or to a live viewer (``spawn``)."""
-    rec = rr.RecordingStream(app_id)
-    if spawn:
-        rec.spawn()
-    elif path is not None:
-        try:
-            Path(path).absolute().parent.mkdir(parents=True, exist_ok=True)
-            rec.save(str(path))
-        except (OSError, RuntimeError) as exc:
-            raise OutputError(f"cannot write rerun recording {path}: {exc}") from exc
-    rec.log("cell", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    return rec
+def body_paths(model: mujoco.MjModel, bodies: list[int] | None = None) -> dict[int, str]:
+    """Entity path of each body in ``bodies`` (default: all) and of its ancestors: the names of the bodies
+    from the world down to it, below ``cell`` (``cell/base/shoulder_link/...``). The world body itself is
+    ``cell`` and has no entry."""
+    wanted = range(1, model.nbody) if bodies is None else bodies
+    paths: dict[int, str] = {}
+
+    def path(b: int) -> str:
+        if b == 0:
+            return "cell"
+        if b not in paths:
+            paths[b] = f"{path(int(model.body_parentid[b]))}/{_entity(model.body(b).name)}"
+        return paths[b]
+
+    for b in wanted:
+        path(int(b))
+    return paths
+
+
+def _transform(pos: np.ndarray, quat_wxyz: np.ndarray) -> rr.Transform3D:
+    return rr.Transform3D(translation=pos, quaternion=rr.Quaternion(xyzw=_xyzw(quat_wxyz)))
 
 
 class CellLogger:
-    """Logs a :class:`SimCell` and camera frames to a rerun recording."""
+    """Logs a :class:`SimCell` (its body tree, geometry and state) and camera frames to a rerun recording."""
 
     def __init__(self, sim: SimCell, rec: rr.RecordingStream):
         self.sim = sim
         self.rec = rec
         m = sim.model
-        self._bodies = sorted({int(m.geom_bodyid[g]) for g in range(m.ngeom) if m.geom_group[g] == VISUAL_GROUP})
+        visual = sorted({int(m.geom_bodyid[g]) for g in range(m.ngeom) if m.geom_group[g] in DRAWN_GROUPS})
+        self.paths = body_paths(m, visual)  # the visual bodies and every body between them and the world
+        # a body without joints (or mocap) never moves relative to its parent: one static transform
+        self._moving = sorted(b for b in self.paths if m.body_jntnum[b] > 0 or m.body_mocapid[b] >= 0)
+        for b in sorted(set(self.paths) - set(self._moving)):
+            rec.log(self.paths[b], _transform(m.body_pos[b], m.body_quat[b]), static=True)
         self._log_geometry()
-        labels = [rr.AnnotationInfo(id=0, label="background", color=(0, 0, 0))]
-        labels += [rr.AnnotationInfo(id=p.index + 1, label=f"{p.index}: {p.cls}") for p in sim.parts]
-        rec.log("cell/camera/segmentation", rr.AnnotationContext(labels), static=True)
+        rec.log("cell/camera/segmentation", instance_context((p.index, p.cls) for p in sim.parts), static=True)
+        self.log_state()  # the jointed bodies' first poses, so the arm stands where it is from the start
 
     def _log_geometry(self) -> None:
         m = self.sim.model
         for g in range(m.ngeom):
-            if m.geom_group[g] != VISUAL_GROUP:
+            if m.geom_group[g] not in DRAWN_GROUPS:
                 continue
-            body = m.body(int(m.geom_bodyid[g])).name
-            path = f"cell/{_entity(body)}/geom_{g}"
+            path = f"{self.paths.get(int(m.geom_bodyid[g]), 'cell')}/geom_{g}"  # the world body is cell itself
             rgba = m.geom_rgba[g] if m.geom_matid[g] < 0 else m.mat_rgba[m.geom_matid[g]]
             color = (np.clip(rgba, 0, 1) * 255).astype(np.uint8)
             pos, quat, size = m.geom_pos[g], _xyzw(m.geom_quat[g]), m.geom_size[g]
@@ -116,24 +135,24 @@ class CellLogger:
             self.rec.log(path, item, static=True)
 
     def log_state(self) -> None:
-        """Log every body's pose at the current simulation time."""
+        """Log the pose of every jointed body relative to its parent at the current simulation time."""
         d = self.sim.data
         self.rec.set_time("sim_time", duration=float(d.time))
         m = self.sim.model
-        for b in self._bodies:
-            self.rec.log(
-                f"cell/{_entity(m.body(b).name)}",
-                rr.Transform3D(translation=d.xpos[b], quaternion=rr.Quaternion(xyzw=_xyzw(d.xquat[b]))),
-            )
+        inv, pos, quat = np.empty(4), np.empty(3), np.empty(4)
+        for b in self._moving:
+            p = int(m.body_parentid[b])
+            mujoco.mju_negQuat(inv, d.xquat[p])  # T_parent_body = T_world_parent^-1 @ T_world_body
+            mujoco.mju_rotVecQuat(pos, d.xpos[b] - d.xpos[p], inv)
+            mujoco.mju_mulQuat(quat, inv, d.xquat[b])
+            self.rec.log(self.paths[b], _transform(pos, quat))
 
     def log_frame(self, frame: Frame, T_base_camera: np.ndarray) -> None:
         """Log a camera frame (RGB, depth, segmentation) with the camera pose and intrinsics."""
         self.rec.set_time("sim_time", duration=float(frame.timestamp))
         q = np.empty(4)
         mujoco.mju_mat2Quat(q, np.ascontiguousarray(T_base_camera[:3, :3]).reshape(9))
-        self.rec.log(
-            "cell/camera", rr.Transform3D(translation=T_base_camera[:3, 3], quaternion=rr.Quaternion(xyzw=_xyzw(q)))
-        )
+        self.rec.log("cell/camera", _transform(T_base_camera[:3, 3], q))
         intr = frame.intrinsics
         self.rec.log(
             "cell/camera",

@@ -1,9 +1,12 @@
 """Rerun logging of a sample of dataset images with their labelled boxes, for inspection.
 
 Entity layout (timeline ``image``: the image index):
-- ``dataset/image``: the RGB image; ``dataset/image/boxes``: labelled boxes (class colours and names);
+- ``dataset/image``: the RGB image; ``dataset/image/boxes``: labelled boxes with class ids, under the class
+  label table (:func:`twin.viz.labels.class_context`, static);
 - ``dataset/image/unlabelled``: boxes of instances below the visibility rule, in grey;
-- ``dataset/image/mask``: the instance mask when the dataset has masks.
+- ``dataset/image/mask``: the instance mask (ids = instance index + 1) when the dataset has masks, with
+  its own label table per image (:func:`twin.viz.labels.instance_context`: "#k class"), so a mask pixel
+  is named after its instance, not after the class whose id happens to equal it.
 """
 
 from __future__ import annotations
@@ -16,12 +19,11 @@ import rerun as rr
 
 from twin.data.layout import finished_images, mask_path, read_gt
 from twin.errors import ConfigError
-from twin.scene.catalog import PART_CLASSES, PART_LABELS
 from twin.seeds import rng_for
-from twin.viz.cell import start_recording
+from twin.viz.labels import CLASS_COLOURS, class_context, instance_context
+from twin.viz.recording import start_recording
 
-#: Colour of each class id (RGB), also used by the stats plots' readers.
-CLASS_COLOURS = [(230, 60, 50), (245, 155, 25), (230, 215, 40), (65, 180, 75), (50, 115, 215), (155, 75, 190)]
+__all__ = ["CLASS_COLOURS", "log_dataset_sample", "log_image"]
 
 
 def log_dataset_sample(root: Path, rrd: Path | None, count: int = 16, *, seed: int, spawn: bool = False) -> dict:
@@ -40,8 +42,8 @@ def log_dataset_sample(root: Path, rrd: Path | None, count: int = 16, *, seed: i
     rng = rng_for(seed)
     sample = sorted(int(i) for i in rng.choice(done, size=min(count, len(done)), replace=False))
     rec = start_recording("twin_dataset", path=rrd, spawn=spawn)
-    info = [rr.AnnotationInfo(id=i, label=PART_LABELS[c], color=CLASS_COLOURS[i]) for i, c in enumerate(PART_CLASSES)]
-    rec.log("dataset/image", rr.AnnotationContext(info), static=True)
+    # boxes only: an instance mask below a class table would take class names for instance ids
+    rec.log("dataset/image/boxes", class_context(), static=True)
     for index in sample:
         log_image(rec, root, index)
     rec.flush()
@@ -82,4 +84,5 @@ def log_image(rec: rr.RecordingStream, root: Path, index: int) -> None:
         mask: np.ndarray | None = cv2.imread(str(mask_file), cv2.IMREAD_UNCHANGED)  # uint8 or uint16 ids
         if mask is None:
             raise ConfigError(f"instance mask {mask_file} is not an image OpenCV can read")
+        rec.log("dataset/image/mask", instance_context((i["instance"], i["class"]) for i in gt["instances"]))
         rec.log("dataset/image/mask", rr.SegmentationImage(mask))
