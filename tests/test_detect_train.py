@@ -330,7 +330,9 @@ def test_cli_detect_eval_export(overfit: dict, shapes: Path, tmp_path: Path, cap
         ["eval", "--data", str(shapes), "--onnx", str(int8), "--split", "val", "--json", str(tmp_path / "e8.json")]
     )
     ev8 = json.loads((tmp_path / "e8.json").read_text())
-    assert rc == 0 and ev8["model"].endswith(" int8") and ev8["map50"] > ev["map50"] - 0.05
+    # the CLI path; how much mAP int8 keeps is tested on the shipped detector (the toy model's int8 mAP depends on
+    # the CPU: test_int8_onnx_keeps_the_shipped_detectors_detections)
+    assert rc == 0 and ev8["model"].endswith(" int8") and ev8["images"] == ev["images"] and ev8["map50"] > 0.3
     capsys.readouterr()
 
 

@@ -163,8 +163,8 @@ class SortingCell:
         self._next_look = None
         self._timer = timer = PhaseTimer(self.arm.clock)
         try:
+            timer.enter("observe")  # before anything takes time: all of the cell's clock lies in some phase
             self.controller.open_gripper()
-            timer.enter("observe")
             self.arm.move_to_observe()
             while True:
                 if self._stop.is_set():
