@@ -84,6 +84,7 @@ OPTIMIZERS: tuple[str, ...] = ("adam", "sgd")
 
 #: Raw output layouts of an ONNX export (twin.detect.export; here so that the CLI lists them without torch).
 #: "yolov5": ``(B, N, 5 + nc)`` = (cx, cy, w, h [px], objectness, class
-#: probabilities), what YOLOv5 v7.0 exports and twin always wrote. "ultralytics": ``(B, 4 + nc, N)`` =
-#: (cx, cy, w, h [px], objectness x class probability), the YOLOv8-style head the ultralytics package decodes.
+#: probabilities), what YOLOv5 v7.0 exports and twin wrote before 2026-12-18. "ultralytics": ``(B, 4 + nc, N)`` =
+#: (cx, cy, w, h [px], objectness x class probability), the YOLOv8-style head the ultralytics package decodes
+#: (`twin export`'s default).
 LAYOUTS = ("yolov5", "ultralytics")
