@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import os
+import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+# The suite sees the shipped six only: a developer's own parts folder would change every class list. Tests of
+# user parts point TWIN_PARTS_DIR at their own folder (monkeypatch.setenv).
+os.environ["TWIN_PARTS_DIR"] = tempfile.mkdtemp(prefix="twin-test-parts-")
 
 import numpy as np
 import pytest

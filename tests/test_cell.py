@@ -15,10 +15,10 @@ from twin.cell.config import CellConfig
 from twin.cell.episode import SortingCell
 from twin.cell.grasp import (
     APPROACH_TIP_CLEARANCE,
-    GRASP_RULES,
     TIP_BELOW_TCP,
     GraspPlanner,
     approach_clearance,
+    catalog_rule,
     gripper_yaw,
 )
 from twin.cell.layout import CellLayout, sim_layout
@@ -118,7 +118,7 @@ def test_no_grasp_when_neighbours_hem_the_part_in():
 def test_class_rules_limit_the_width():
     wide = box_map(box=((10, 50), (10, 40)))  # 60 mm wide in x, 80 mm in y
     assert GraspPlanner().plan(wide, "elbow") is None  # the elbow is gripped across the pipe only
-    assert GRASP_RULES["screwdriver"].min_width > 0.006
+    assert catalog_rule("screwdriver").min_width > 0.006
     thin = box_map(box=((10, 50), (28, 31)))  # a 6 mm shaft
     assert GraspPlanner().plan(thin, "screwdriver") is None
     assert GraspPlanner().plan(thin, "valve") is not None

@@ -62,7 +62,7 @@ def test_same_seed_gives_the_same_scene(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--classes", "hammer"], "invalid choice: 'hammer'"),
+        (["--classes", "hammer"], "unknown part class 'hammer'; valid classes: screwdriver"),
         (["--seed", "1.5"], "the seed must be an integer"),
         (["--parts", "-3"], "expected a number >= 0"),
         (["--parts", "400"], "at most about"),

@@ -27,7 +27,7 @@ from twin.cell.perception import PartView  # noqa: E402
 from twin.cell.records import PickRecord  # noqa: E402
 from twin.detect.infer import Detection  # noqa: E402
 from twin.errors import ConfigError  # noqa: E402
-from twin.scene.catalog import PART_CLASSES, PART_LABELS  # noqa: E402
+from twin.scene.catalog import PART_CLASSES, part_label  # noqa: E402
 from twin.sim.cell import SimCell  # noqa: E402
 from twin.viz import recording, start_live, start_recording  # noqa: E402
 from twin.viz.sort import SortLogger  # noqa: E402
@@ -157,7 +157,7 @@ def test_sort_recording_verifies_with_tree_class_ids_contexts_and_blueprint(sim:
     boxes = rows["/cell/camera/rgb/detections"]
     assert boxes["Boxes2D:class_ids"][-1] == [PART_CLASSES.index("tee_valve"), PART_CLASSES.index("flange_coupling")]
     assert context(rows["/cell/camera/rgb"]["AnnotationContext:context"]) == {
-        i: PART_LABELS[c] for i, c in enumerate(PART_CLASSES)
+        i: part_label(c) for i, c in enumerate(PART_CLASSES)
     }
     # the simulator's segmentation has its own table: instance index + 1 -> that instance and its class
     seg = context(rows["/cell/camera/segmentation"]["AnnotationContext:context"])

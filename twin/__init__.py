@@ -41,7 +41,7 @@ if TYPE_CHECKING:
     from twin.detect.infer import BaseDetector, Detection, Detector, load_detector
     from twin.detect.model import YOLOv5
     from twin.errors import AssetError, ConfigError, OutputError, SceneError, TwinError
-    from twin.scene.catalog import PART_CLASSES, PartInfo, part_info
+    from twin.scene.catalog import PART_CLASSES, Catalog, PartInfo, active_catalog, part_classes, part_info
     from twin.scene.compose import compile_cell
     from twin.sim.camera import SimCamera
     from twin.sim.cell import SimCell
@@ -57,6 +57,9 @@ _API = {
     "PART_CLASSES": "twin.scene.catalog",
     "PartInfo": "twin.scene.catalog",
     "part_info": "twin.scene.catalog",
+    "part_classes": "twin.scene.catalog",
+    "active_catalog": "twin.scene.catalog",
+    "Catalog": "twin.scene.catalog",
     "compile_cell": "twin.scene.compose",
     "SimCell": "twin.sim.cell",
     "SimCamera": "twin.sim.camera",
@@ -101,6 +104,9 @@ _API = {
 
 __all__ = [
     "PART_CLASSES",
+    "Catalog",
+    "active_catalog",
+    "part_classes",
     "SHIPPED_WEIGHTS",
     "ArmIK",
     "AssetError",

@@ -17,7 +17,7 @@ from typing import Any
 
 from twin.cell.jsonfields import check_keys, finite_numbers, is_number, json_kind, read_json_file
 from twin.errors import ConfigError
-from twin.scene.catalog import PART_CLASSES
+from twin.scene.catalog import part_classes
 
 #: Pick thresholds above the floor for the classes the shipped detector confuses, measured by
 #: benchmarks/bench_class_confidence.py on 300 development tables (seeds 200..499, one frame each,
@@ -240,11 +240,11 @@ def _class_thresholds(value: object, what: str) -> dict[str, float]:
     """A ``class_confidence`` object: part class -> finite number."""
     if not isinstance(value, dict):
         raise ConfigError(
-            f"{what} must be an object keyed by part class ({', '.join(PART_CLASSES)}), got {json_kind(value)}"
+            f"{what} must be an object keyed by part class ({', '.join(part_classes())}), got {json_kind(value)}"
         )
-    unknown = sorted(str(k) for k in value if k not in PART_CLASSES)
+    unknown = sorted(str(k) for k in value if k not in part_classes())
     if unknown:
-        raise ConfigError(f"{what}: {', '.join(unknown)} is not a part class; valid: {', '.join(PART_CLASSES)}")
+        raise ConfigError(f"{what}: {', '.join(unknown)} is not a part class; valid: {', '.join(part_classes())}")
     return {k: finite_numbers([v], 1, f"{what}: {k}")[0] for k, v in value.items()}
 
 

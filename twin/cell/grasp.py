@@ -14,9 +14,9 @@ run of obstacle cells through the part, so that run must
 * leave the palm above the fingers clear of anything taller (a part on a pile next to it).
 
 Among valid candidates the planner takes the one nearest the part's centroid seen from above (least
-torque on the pads), then the one with the most pad contact, then the narrowest. Per-class rules keep
-the fingers where the shape demands: the screwdriver by its handle (not the 6 mm shaft), the elbow
-across the pipe (not across both legs of the L).
+torque on the pads), then the one with the most pad contact, then the narrowest. Per-class rules (the
+catalog's ``grasp_rule``) keep the fingers where the shape demands: the screwdriver by its handle (not
+the 6 mm shaft), the elbow across the pipe (not across both legs of the L).
 
 Units: metres and radians; the grasp pose is ``T_base_tcp`` with the tool pointing down.
 """
@@ -30,6 +30,7 @@ import numpy as np
 
 from twin.cell.perception import HeightMap
 from twin.control.ik import top_down_pose
+from twin.scene.catalog import part_info
 from twin.sim.robot_spec import robot_spec
 
 #: Gripper geometry [m] (assets/mjcf/gripper.xml): finger extent along the jaw, finger thickness along
@@ -73,11 +74,14 @@ class GraspRule:
     max_width: float = MAX_OPENING - 2 * CLEARANCE
 
 
-#: Shape-specific rules (others use the default).
-GRASP_RULES: dict[str, GraspRule] = {
-    "screwdriver": GraspRule(min_width=0.018),  # the handle, not the shaft
-    "elbow": GraspRule(max_width=0.045),  # across the pipe, not across the L
-}
+def catalog_rule(cls: str) -> GraspRule:
+    """The width rule of class ``cls`` from its catalog entry (``grasp_rule``; the default where it gives none)."""
+    info = part_info(cls)
+    default = GraspRule()
+    return GraspRule(
+        min_width=default.min_width if info.grasp_min_width is None else info.grasp_min_width,
+        max_width=default.max_width if info.grasp_max_width is None else info.grasp_max_width,
+    )
 
 
 @dataclass(frozen=True)
@@ -156,17 +160,17 @@ class GraspPlanner:
     """Searches a :class:`HeightMap` for the best top-down grasp of the part in it.
 
     Args:
-        rules: Per-class width rules (defaults: :data:`GRASP_RULES`).
+        rules: Per-class width rules (default: each class's catalog rule, :func:`catalog_rule`).
     """
 
     def __init__(self, rules: dict[str, GraspRule] | None = None):
-        self.rules = dict(GRASP_RULES if rules is None else rules)
+        self.rules = dict(rules) if rules is not None else None
 
     def plan(self, hm: HeightMap, cls: str, table_height: float = 0.0) -> Grasp | None:
         """The best grasp of the part in ``hm``, or None when no finger placement is free and valid."""
         if not hm.part.any():
             return None
-        rule = self.rules.get(cls, GraspRule())
+        rule = catalog_rule(cls) if self.rules is None else self.rules.get(cls, GraspRule())
         top = hm.part_top
         levels = sorted({max(MIN_GRASP_HEIGHT, round(z, 3)) for z in (top - 0.012, top - 0.02, 0.55 * top)})
         levels = [z for z in levels if z <= top - 0.004]

@@ -1,4 +1,4 @@
-"""Where things are in the sorting cell: the pick region on the table, the six bins, the observe pose.
+"""Where things are in the sorting cell: the pick region on the table, a bin per class, the observe pose.
 
 This is cell configuration, not ground truth: a real cell measures it once when the bins are bolted
 down. The simulated cell's values are read from the scene model (``assets/mjcf/scene.xml``), so the
@@ -9,6 +9,7 @@ or from JSON (:meth:`CellLayout.from_json`, a file: :meth:`CellLayout.load`).
 from __future__ import annotations
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from twin.cell.jsonfields import check_keys, finite_numbers, json_kind, read_json_file
 from twin.errors import ConfigError
-from twin.scene.catalog import PART_CLASSES
+from twin.scene.catalog import part_classes
 
 #: Height [m] of a released part's underside above the bin's walls.
 RELEASE_CLEARANCE = 0.02
@@ -171,14 +172,14 @@ class CellLayout:
         raw_bins = data["bins"]
         if not isinstance(raw_bins, dict) or not raw_bins:
             raise ConfigError(
-                f"{source}: bins must be a non-empty object keyed by part class ({', '.join(PART_CLASSES)}), "
+                f"{source}: bins must be a non-empty object keyed by part class ({', '.join(part_classes())}), "
                 f"got {json_kind(raw_bins)}"
             )
         bins = {}
         for c, b in raw_bins.items():
             where = f"{source}: bin {c!r}"
-            if c not in PART_CLASSES:
-                raise ConfigError(f"{where} is not a part class; valid: {', '.join(PART_CLASSES)}")
+            if c not in part_classes():
+                raise ConfigError(f"{where} is not a part class; valid: {', '.join(part_classes())}")
             if not isinstance(b, dict):
                 raise ConfigError(f"{where} must be an object with {', '.join(BIN_KEYS)}, got {json_kind(b)}")
             check_keys(b, BIN_KEYS, ("centre", "half_size"), where)
@@ -213,16 +214,21 @@ LAYOUT_KEYS = ("pick_region", "table_height", "observe_position", "check_positio
 BIN_KEYS = ("centre", "half_size", "wall_height")
 
 
+def sim_layout(bin_classes: Sequence[str] | None = None) -> CellLayout:
+    """The layout of the simulated cell, read from the scene model (bin bodies, work-area site): a bin for
+    each of ``bin_classes`` (default: every class of the active catalog)."""
+    return _sim_layout(tuple(part_classes() if bin_classes is None else bin_classes))
+
+
 @functools.cache
-def sim_layout() -> CellLayout:
-    """The layout of the simulated cell, read once from the scene model (bin bodies, work-area site)."""
+def _sim_layout(bin_classes: tuple[str, ...]) -> CellLayout:
     from twin.scene.compose import compile_cell
     from twin.scene.placement import WorkArea
 
-    model = compile_cell([]).model
+    model = compile_cell([], bin_classes=bin_classes).model
     area = WorkArea.from_model(model)
     bins = {}
-    for cls in PART_CLASSES:
+    for cls in bin_classes:
         body = model.body(f"bin_{cls}")
         floor = model.site(f"bin_{cls}")
         # inside half size = floor half size minus the wall thickness (walls are the body's 2nd..5th boxes)

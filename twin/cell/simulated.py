@@ -26,7 +26,7 @@ from twin.cell.truth import EpisodeTruth, SimTruth
 from twin.control.backends import BACKENDS
 from twin.control.controller import Controller, backend_class
 from twin.errors import CalibrationError, ConfigError
-from twin.scene.catalog import PART_CLASSES
+from twin.scene.catalog import part_classes
 from twin.seeds import TABLE_CLASSES_WORD, sequence, words_rng
 from twin.sim.camera import SimCamera
 from twin.sim.cell import SimCell
@@ -39,7 +39,7 @@ FAULTS_STREAM = "episode-faults"
 
 
 def random_classes(
-    seed: int, min_parts: int = 6, max_parts: int = 12, classes: Sequence[str] = PART_CLASSES
+    seed: int, min_parts: int = 6, max_parts: int = 12, classes: Sequence[str] | None = None
 ) -> list[str]:
     """Classes of a random table: ``min_parts``..``max_parts`` parts drawn uniformly from ``classes``.
 
@@ -50,7 +50,8 @@ def random_classes(
         raise ConfigError(f"need 1 <= min_parts <= max_parts, got {min_parts} and {max_parts}")
     rng = words_rng(seed, TABLE_CLASSES_WORD)
     n = int(rng.integers(min_parts, max_parts + 1))
-    return [str(c) for c in rng.choice(list(classes), size=n)]
+    pool = part_classes() if classes is None else classes
+    return [str(c) for c in rng.choice(list(pool), size=n)]
 
 
 def load_perception(calibration: Path, camera, table_height: float) -> Perception:

@@ -21,6 +21,7 @@ from twin.errors import TwinError
 #: and optionally ``summary_text`` (the readable summary printed instead of the JSON) as defaults.
 COMMAND_MODULES: tuple[str, ...] = (
     "twin.cli.scene",
+    "twin.cli.parts",
     "twin.cli.calibrate",
     "twin.cli.dataset",
     "twin.cli.detect",
@@ -50,6 +51,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     to_stdout = str(getattr(args, "json", None)) == STDOUT
     try:
+        if getattr(args, "parts_dir", None) is not None:
+            from twin.scene.catalog import use_parts_dir
+
+            use_parts_dir(args.parts_dir)
         if getattr(args, "json", None) is not None and not to_stdout:
             check_output_file(args.json)  # before the work, not after it (every command has --json)
         summary = args.func(args)

@@ -5,6 +5,28 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from pathlib import Path
+
+
+def add_parts_dir_flag(p: argparse.ArgumentParser) -> None:
+    """``--parts-dir DIR``: the user parts folder (``twin parts add`` writes there) whose parts join the six
+    shipped classes; main() makes it the process's before the command runs (twin.scene.catalog.use_parts_dir)."""
+    p.add_argument(
+        "--parts-dir",
+        type=Path,
+        metavar="DIR",
+        help="user parts folder (default: $TWIN_PARTS_DIR, else ~/.local/share/twin/parts)",
+    )
+
+
+def check_class_names(names: list[str] | None) -> list[str] | None:
+    """``--classes`` checked against the active catalog (after --parts-dir): SceneError listing the valid ones."""
+    from twin.scene.catalog import check_class
+
+    return None if names is None else [check_class(n) for n in names]
+
+
+CLASSES_HELP = "part classes (default: every class of the catalog, see 'twin parts list')"
 
 
 def add_progress_flag(p: argparse.ArgumentParser) -> None:

@@ -6,9 +6,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from twin.cli.args import add_progress_flag, random_seed, show_progress, whole_number
+from twin.cli.args import (
+    CLASSES_HELP,
+    add_parts_dir_flag,
+    add_progress_flag,
+    check_class_names,
+    random_seed,
+    show_progress,
+    whole_number,
+)
 from twin.errors import ConfigError
-from twin.scene.catalog import PART_CLASSES
 from twin.scene.randomize import RANDOMIZERS
 
 
@@ -35,7 +42,7 @@ def cmd_generate(args: argparse.Namespace) -> dict:
         num=args.num,
         seed=args.seed,
         split=parse_split(args.split),
-        classes=tuple(args.classes) if args.classes else PART_CLASSES,
+        classes=tuple(check_class_names(args.classes) or ()),
         views_per_scene=args.views_per_scene,
         min_visible_fraction=args.min_visible,
         min_pixels=args.min_pixels,
@@ -108,9 +115,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--num", type=whole_number, help="number of images (>= 1)")
     p.add_argument("--seed", type=random_seed, default=0, help="random seed (integer in [0, 2**32-1], default 0)")
     p.add_argument("--split", default="4:1:1", help="train:val:test ratio (default 4:1:1)")
-    p.add_argument(
-        "--classes", nargs="+", metavar="CLASS", help=f"part classes to use (default all): {', '.join(PART_CLASSES)}"
-    )
+    p.add_argument("--classes", nargs="+", metavar="CLASS", help=CLASSES_HELP)
+    add_parts_dir_flag(p)
     p.add_argument("--workers", type=whole_number, help="renderer processes (default: all cores)")
     p.add_argument("--shard", metavar="I/N", help="make only shard I of N (0-based); merge shards with 'merge'")
     p.add_argument("--views-per-scene", type=whole_number, default=4, help="images per settled pile (default 4)")

@@ -8,7 +8,15 @@ import signal
 import sys
 from pathlib import Path
 
-from twin.cli.args import add_progress_flag, fraction, int_at_least, random_seed, show_progress
+from twin.cli.args import (
+    add_parts_dir_flag,
+    add_progress_flag,
+    check_class_names,
+    fraction,
+    int_at_least,
+    random_seed,
+    show_progress,
+)
 
 #: Camera choices of `twin run`.
 CAMERAS = ("sim", "realsense")
@@ -156,7 +164,7 @@ def _sim_episode(args, detector, calibration: Path, backend: str, title: str, ou
     from twin.cell.simulated import random_classes, run_sim_episode
     from twin.errors import TwinError
 
-    classes = list(args.classes) if args.classes else random_classes(args.seed, args.parts or 6, args.parts or 12)
+    classes = check_class_names(args.classes) or random_classes(args.seed, args.parts or 6, args.parts or 12)
     keeper = FrameKeeper()
     files: list[Path] = []
     rec = _recording(args, f"twin_{title.split()[1]}", output, files)
@@ -299,13 +307,13 @@ def _real_episode(args, detector, layout, output: _Output) -> dict:
 
 def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
     from twin.cell.config import CellConfig
-    from twin.scene.catalog import PART_CLASSES
 
     p.add_argument("--seed", type=random_seed, default=0, help="seed of the random table (simulated cell; 0..2**32-1)")
     p.add_argument(
         "--parts", type=int_at_least(1), help="number of parts on the simulated table (default: random 6..12)"
     )
-    p.add_argument("--classes", nargs="+", choices=PART_CLASSES, metavar="CLASS", help="exact parts to lay out")
+    p.add_argument("--classes", nargs="+", metavar="CLASS", help="exact parts to lay out (catalog classes)")
+    add_parts_dir_flag(p)
     p.add_argument(
         "--piled", action="store_true", help="a dense table: parts may rest on each other (more than lie side by side)"
     )

@@ -6,8 +6,8 @@ import argparse
 import time
 from pathlib import Path
 
-from twin.cli.args import int_at_least, random_seed
-from twin.scene.catalog import PART_CLASSES
+from twin.cli.args import CLASSES_HELP, add_parts_dir_flag, check_class_names, int_at_least, random_seed
+from twin.scene.catalog import part_classes
 
 #: The files `twin scene` writes into --out (twin.scene.snapshot.write_snapshot); the folder is replaced whole.
 SCENE_FILES = ("rgb.png", "depth.png", "segmentation.png", "camera.json", "parts.json")
@@ -28,7 +28,7 @@ def cmd_scene(args: argparse.Namespace) -> dict:
     t0 = time.perf_counter()
     # the seed's root stream (twin.seeds) draws the classes, SimCell.build the drop poses and the capture the
     # depth noise, each from a fresh generator of it: kept so, for the scenes made so far
-    classes = draw_classes(args.parts, args.classes or PART_CLASSES, rng_for(args.seed))
+    classes = draw_classes(args.parts, check_class_names(args.classes) or part_classes(), rng_for(args.seed))
     sim = SimCell.build(classes, seed=args.seed)
     t_build = time.perf_counter() - t0
     settle_time = float(sim.data.time)
@@ -70,13 +70,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=random_seed, default=0, help="random seed (integer in [0, 2**32-1], default 0)")
     p.add_argument("--parts", type=int_at_least(0), default=6, help="number of parts to drop (default 6)")
-    p.add_argument(
-        "--classes",
-        nargs="+",
-        choices=PART_CLASSES,
-        metavar="CLASS",
-        help=f"classes to draw parts from (default all): {', '.join(PART_CLASSES)}",
-    )
+    p.add_argument("--classes", nargs="+", metavar="CLASS", help=CLASSES_HELP)
+    add_parts_dir_flag(p)
     p.add_argument("--out", type=Path, default=Path("out/scene"), help="output folder (default out/scene)")
     p.add_argument("--depth-noise", action="store_true", help="apply the D435 depth noise model")
     p.add_argument("--rerun", type=Path, metavar="FILE", help="also log the cell and the frame to this .rrd file")

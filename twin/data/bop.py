@@ -50,10 +50,11 @@ import cv2
 import numpy as np
 
 from twin.assets import asset_path
+from twin.data.layout import dataset_names
 from twin.errors import AssetError, ConfigError, OutputError
 from twin.fileio import StagedFolder, encode_png, write_bytes_atomic
 from twin.geometry import invert, quat_to_mat
-from twin.scene.catalog import PART_CLASSES, check_class
+from twin.scene.catalog import part_info
 from twin.scene.randomize import VISUAL_GROUP  # the part XMLs' "visual" geom class
 
 #: Written at the top of every export: marks a folder this module may replace, and says what it holds.
@@ -108,7 +109,7 @@ def part_model(cls: str) -> PartModel:
     """
     import mujoco
 
-    path = asset_path(f"parts/{check_class(cls)}.xml")
+    path = part_info(cls).mjcf or asset_path(f"parts/{cls}.xml")
     try:
         model = mujoco.MjModel.from_xml_path(str(path))
     except Exception as exc:  # MuJoCo raises ValueError with a parser message
@@ -409,16 +410,16 @@ def _read_png16(path: Path, gt_file: Path, what: str) -> np.ndarray:
     return image
 
 
-def _write_models(root: Path) -> dict[str, dict]:
+def _write_models(root: Path, names: tuple[str, ...]) -> dict[str, dict]:
     (root / "models").mkdir()
     infos = {}
-    for class_id, cls in enumerate(PART_CLASSES):
+    for class_id, cls in enumerate(names):
         obj = object_id(class_id)
         model = part_model(cls)
         write_bytes_atomic(root / "models" / model_name(obj), ply_bytes(model, f"twin part {cls} [mm]"))
         infos[obj] = model_info(model.vertices)
     write_bytes_atomic(root / "models" / "models_info.json", bop_json(infos))
-    return {model_name(object_id(i)): {"class": c, **infos[object_id(i)]} for i, c in enumerate(PART_CLASSES)}
+    return {model_name(object_id(i)): {"class": c, **infos[object_id(i)]} for i, c in enumerate(names)}
 
 
 def export_bop(dataset_dir: Path, out_dir: Path, *, progress: bool = False) -> dict:
@@ -448,7 +449,7 @@ def export_bop(dataset_dir: Path, out_dir: Path, *, progress: bool = False) -> d
     num = int(manifest["identity"]["num"])
     with StagedFolder(out_dir) as staged:
         root = staged.staging
-        models = _write_models(root)
+        models = _write_models(root, dataset_names(dataset_dir))
         scenes: dict[tuple[str, int], dict[str, dict[int, Any]]] = {}
         per_split: dict[str, dict[str, Any]] = {}
         instances = 0
@@ -504,7 +505,7 @@ def _manifest_bytes(dataset_dir: Path, manifest: dict) -> bytes:
         "generator": "twin.data.bop",
         "dataset": str(Path(dataset_dir).resolve()),
         "dataset_identity": manifest["identity"],
-        "obj_ids": {str(object_id(i)): c for i, c in enumerate(PART_CLASSES)},
+        "obj_ids": {str(object_id(i)): c for i, c in enumerate(dataset_names(dataset_dir))},
         "units": {"models": "mm", "cam_t_m2c": "mm", "cam_t_w2c": "mm", "depth": "value * depth_scale = mm"},
         "frames": {"world": "twin base frame", "model": "twin part frame (T_base_part's)", "camera": "OpenCV"},
         "ids": {"scene_id": "twin scene index", "im_id": "twin image index", "gt_id": "twin instance index"},

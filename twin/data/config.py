@@ -7,7 +7,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 
 from twin.errors import ConfigError
-from twin.scene.catalog import PART_CLASSES, check_class
+from twin.scene.catalog import SHIPPED_CLASSES, check_class, part_classes
 from twin.scene.randomize import RandomizationConfig
 
 #: Version of the file layout and of the generator; a folder of another version is a different dataset.
@@ -26,7 +26,8 @@ class DatasetConfig:
         num: Number of images (>= 1).
         seed: Seed of everything random.
         split: Ratio train : val : test (non-negative, positive sum; default 4 : 1 : 1 as in the paper).
-        classes: Part classes that may appear (class ids stay those of PART_CLASSES).
+        classes: Part classes that may appear (default all of ``names``; class ids are their index in ``names``).
+        names: Class names by class id: the active part catalog's (twin.scene.catalog); given, they must be it.
         views_per_scene: Images rendered of one settled pile, each under its own lights, textures,
             materials, camera jitter and sensor effects (physics runs once per scene).
         min_visible_fraction: Instances less visible than this (visible pixels / pixels of the
@@ -42,7 +43,8 @@ class DatasetConfig:
     num: int
     seed: int = 0
     split: tuple[float, float, float] = (4.0, 1.0, 1.0)
-    classes: tuple[str, ...] = PART_CLASSES
+    classes: tuple[str, ...] = ()
+    names: tuple[str, ...] = ()
     views_per_scene: int = 4
     min_visible_fraction: float = 0.15
     min_pixels: int = 20
@@ -64,12 +66,18 @@ class DatasetConfig:
                 f"(e.g. 4:1:1), got {':'.join(f'{v:g}' for v in split)}"
             )
         object.__setattr__(self, "split", split)
-        if not self.classes:
-            raise ConfigError(f"give at least one part class; valid classes: {', '.join(PART_CLASSES)}")
-        classes = tuple(check_class(c) for c in self.classes)
+        catalog = part_classes()
+        names = tuple(self.names) or catalog
+        if names != catalog:
+            raise ConfigError(
+                f"the dataset's classes are {', '.join(names)} but the active part catalog holds {', '.join(catalog)}; "
+                "give the parts folder it was made with (--parts-dir or TWIN_PARTS_DIR)"
+            )
+        object.__setattr__(self, "names", names)
+        classes = tuple(check_class(c) for c in self.classes) if self.classes else names
         if len(set(classes)) != len(classes):
             raise ConfigError(f"part classes are listed twice: {list(classes)}")
-        object.__setattr__(self, "classes", tuple(c for c in PART_CLASSES if c in classes))
+        object.__setattr__(self, "classes", tuple(c for c in names if c in classes))
         if not 1 <= self.views_per_scene <= 64:
             raise ConfigError(f"views_per_scene must lie in 1..64, got {self.views_per_scene}")
         if not 0.0 <= self.min_visible_fraction <= 1.0:
@@ -92,6 +100,8 @@ class DatasetConfig:
             "seed": self.seed,
             "split": list(self.split),
             "classes": list(self.classes),
+            # Only beside user parts: a dataset of the shipped six keeps the identity it always had.
+            **({"names": list(self.names)} if self.names != SHIPPED_CLASSES else {}),
             "views_per_scene": self.views_per_scene,
             "min_visible_fraction": self.min_visible_fraction,
             "min_pixels": self.min_pixels,
@@ -115,6 +125,7 @@ class DatasetConfig:
             raise ConfigError(f"unknown dataset settings {unknown}; valid: {sorted(known)}")
         data["split"] = tuple(data["split"])
         data["classes"] = tuple(data["classes"])
+        data["names"] = tuple(data.get("names", SHIPPED_CLASSES))
         data["randomization"] = RandomizationConfig.from_json(data["randomization"])
         return cls(**data)
 

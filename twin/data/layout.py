@@ -32,7 +32,7 @@ from twin.data.config import JPEG_QUALITY, SPLITS, DatasetConfig
 from twin.data.render import RenderedImage
 from twin.errors import ConfigError, OutputError
 from twin.fileio import encode_png, write_bytes_atomic, write_json_atomic
-from twin.scene.catalog import PART_CLASSES
+from twin.scene.catalog import SHIPPED_CLASSES, part_classes
 from twin.scene.snapshot import depth_to_png16
 
 MANIFEST = "dataset.json"
@@ -127,6 +127,13 @@ def remove_stale_temporaries(root: Path) -> int:
 # ---- the manifest -----------------------------------------------------------------------------
 
 
+def dataset_names(root: Path) -> tuple[str, ...]:
+    """Class names by class id of the dataset in ``root``: from its manifest (a dataset made beside user parts
+    records them), else the shipped six."""
+    manifest = read_manifest(root) or {}
+    return tuple(manifest.get("identity", {}).get("names", SHIPPED_CLASSES))
+
+
 def read_manifest(root: Path) -> dict | None:
     path = Path(root) / MANIFEST
     if not path.exists():
@@ -205,8 +212,9 @@ def read_gt(root: Path, index: int) -> dict:
 COCO_FIRST_CATEGORY_ID = 1
 
 
-def coco_categories(names: Sequence[str] = PART_CLASSES) -> list[dict]:
-    """COCO categories of the classes: id = class id + COCO_FIRST_CATEGORY_ID."""
+def coco_categories(names: Sequence[str] | None = None) -> list[dict]:
+    """COCO categories of the classes (default: the active catalog's): id = class id + COCO_FIRST_CATEGORY_ID."""
+    names = part_classes() if names is None else names
     return [{"id": i + COCO_FIRST_CATEGORY_ID, "name": n, "supercategory": "part"} for i, n in enumerate(names)]
 
 
@@ -276,8 +284,8 @@ def write_final_files(root: Path, splits: Sequence[str], masks: bool = False) ->
         "train": "images/train",
         "val": "images/val",
         "test": "images/test",
-        "nc": len(PART_CLASSES),
-        "names": dict(enumerate(PART_CLASSES)),
+        "nc": len(part_classes()),
+        "names": dict(enumerate(part_classes())),
     }
     write_file(root / "data.yaml", yaml.safe_dump(data, sort_keys=False).encode())
     return {s: len(v) for s, v in by_split.items()}

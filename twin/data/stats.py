@@ -13,10 +13,9 @@ from typing import Any
 import numpy as np
 
 from twin.data.config import SPLITS
-from twin.data.layout import MANIFEST, read_gt
+from twin.data.layout import MANIFEST, dataset_names, read_gt
 from twin.errors import ConfigError, OutputError
 from twin.fileio import write_bytes_atomic, write_json_atomic
-from twin.scene.catalog import PART_CLASSES
 
 #: COCO's area limits of small and medium objects [px^2].
 SMALL_AREA = 32**2
@@ -69,6 +68,7 @@ def dataset_stats(root: Path, out: Path | None = None) -> dict:
     root = Path(root)
     out = Path(out) if out is not None else root / "stats"
     boxes, per_split = collect_boxes(root)
+    names = dataset_names(root)
     cls = np.array([b["class_id"] for b in boxes], int)
     split_of = np.array([b["split"] for b in boxes])
     w = np.array([b["w"] for b in boxes], float)
@@ -85,12 +85,12 @@ def dataset_stats(root: Path, out: Path | None = None) -> dict:
                 "images": v["images"],
                 "background_images": v["background_images"],
                 "boxes": int((split_of == s).sum()),
-                "class_counts": {c: int(((split_of == s) & (cls == i)).sum()) for i, c in enumerate(PART_CLASSES)},
+                "class_counts": {c: int(((split_of == s) & (cls == i)).sum()) for i, c in enumerate(names)},
                 "unlabelled_instances": dict(sorted(v["unlabelled"].items())),
             }
             for s, v in per_split.items()
         },
-        "class_counts": {c: int((cls == i).sum()) for i, c in enumerate(PART_CLASSES)},
+        "class_counts": {c: int((cls == i).sum()) for i, c in enumerate(names)},
         "box_size_px": _summary(w, h),
         "box_area_buckets": {
             "small (< 32^2 px)": int((area < SMALL_AREA).sum()),
@@ -98,7 +98,7 @@ def dataset_stats(root: Path, out: Path | None = None) -> dict:
             "large (>= 96^2 px)": int((area >= MEDIUM_AREA).sum()),
         },
         "per_class_box_size_px": {
-            c: _summary(w[cls == i], h[cls == i]) for i, c in enumerate(PART_CLASSES) if (cls == i).any()
+            c: _summary(w[cls == i], h[cls == i]) for i, c in enumerate(names) if (cls == i).any()
         },
         "box_centre_histogram_10x10": np.histogram2d(cy, cx, bins=10, range=[[0, 1], [0, 1]])[0].astype(int).tolist(),
         "truncated_boxes": int(sum(b["truncated"] for b in boxes)),
@@ -108,7 +108,7 @@ def dataset_stats(root: Path, out: Path | None = None) -> dict:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(f"cannot create the stats folder {out}: {exc.strerror}") from exc
-    files = _plots(out, cls, split_of, w, h, cx, cy, np.array([b["visible_fraction"] for b in boxes], float))
+    files = _plots(out, cls, split_of, w, h, cx, cy, np.array([b["visible_fraction"] for b in boxes], float), names)
     write_json_atomic(out / "stats.json", stats)
     return {"command": "dataset stats", **stats, "files": [str(out / "stats.json"), *map(str, files)]}
 
@@ -134,6 +134,7 @@ def _plots(
     cx: np.ndarray,
     cy: np.ndarray,
     visible: np.ndarray,
+    names: tuple[str, ...],
 ) -> list[Path]:
     """The four PNG plots (instances per class and split, box sizes, box centres, visible fractions)."""
     import io
@@ -152,11 +153,11 @@ def _plots(
 
     files = []
     fig, ax = plt.subplots(figsize=(8, 4))
-    x = np.arange(len(PART_CLASSES))
+    x = np.arange(len(names))
     for k, s in enumerate(SPLITS):
-        counts = [int(((split_of == s) & (cls == i)).sum()) for i in range(len(PART_CLASSES))]
+        counts = [int(((split_of == s) & (cls == i)).sum()) for i in range(len(names))]
         ax.bar(x + (k - 1) * 0.27, counts, width=0.27, label=s)
-    ax.set_xticks(x, PART_CLASSES, rotation=20)
+    ax.set_xticks(x, names, rotation=20)
     ax.set_ylabel("instances")
     ax.set_title("Instances per class")
     ax.legend()
@@ -167,7 +168,7 @@ def _plots(
     axes[0].set_xlabel("box width [px]")
     axes[0].set_ylabel("box height [px]")
     axes[0].set_title("Box sizes")
-    for i, c in enumerate(PART_CLASSES):
+    for i, c in enumerate(names):
         if (cls == i).any():
             axes[1].hist(np.sqrt(w[cls == i] * h[cls == i]), bins=30, histtype="step", label=c)
     axes[1].axvline(32, color="k", lw=0.8, ls="--")

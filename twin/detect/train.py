@@ -50,7 +50,8 @@ class TrainConfig:
             (the camera's 640 px), so the model learns parts at the pixel size it infers them at; the
             checkpoint's inference size is then ``load_size``.
         init_weights: Start from this checkpoint's (EMA) weights with a fresh schedule (a warm restart;
-            None = random init). Not used by ``--resume``, which restores everything.
+            None = random init; a checkpoint for fewer classes, the first of this run's, fine-tunes for added
+            parts). Not used by ``--resume``, which restores everything.
         epochs, batch: Length and batch size.
         optimizer: "adam" (paper) or "sgd".
         lr0, lrf: Initial LR and final LR fraction.
@@ -436,20 +437,38 @@ def train(
 
 
 def _init_from(model: YOLOv5, path: str) -> None:
-    """Copy a checkpoint's weights into ``model``; ConfigError if its variant or classes differ."""
+    """Copy a checkpoint's weights into ``model``; ConfigError if its variant differs or its classes are not
+    the first of this run's.
+
+    Fine-tuning for more classes (a user part added after the shipped six, twin.scene.catalog): when the
+    checkpoint's class names are a prefix of the run's, every weight is copied and the detection head's
+    outputs of the known classes too (box, objectness and those class channels of each anchor); the new
+    classes' channels keep their fresh initialisation (YOLOv5's class prior bias).
+    """
     from twin.detect.checkpoint import load_model
 
     src, _ = load_model(path)
-    if (src.config.names, src.config.scale, src.config.cbam) != (
-        model.config.names,
-        model.config.scale,
-        model.config.cbam,
-    ):
+    same_variant = (src.config.scale, src.config.cbam) == (model.config.scale, model.config.cbam)
+    old, new = tuple(src.config.names), tuple(model.config.names)
+    if not same_variant or new[: len(old)] != old:
         raise ConfigError(
-            f"--init-weights {path} is a {src.config.label} for {list(src.config.names)}; this run trains a "
-            f"{model.config.label} for {list(model.config.names)}"
+            f"--init-weights {path} is a {src.config.label} for {list(old)}; this run trains a "
+            f"{model.config.label} for {list(new)} (the checkpoint's classes must be the first of the run's)"
         )
-    model.load_state_dict(src.state_dict())
+    if old == new:
+        model.load_state_dict(src.state_dict())
+        return
+    source = src.state_dict()
+    target = model.state_dict()
+    na, no_old, no_new = model.detect.na, len(old) + 5, len(new) + 5
+    for key, value in source.items():
+        if key.startswith("detect.m.") and value.ndim >= 1 and value.shape[0] == na * no_old:
+            grown = target[key].clone().view(na, no_new, *value.shape[1:])
+            grown[:, :no_old] = value.view(na, no_old, *value.shape[1:])
+            target[key] = grown.view(na * no_new, *value.shape[1:])
+        else:
+            target[key] = value
+    model.load_state_dict(target)
 
 
 def _write_csv(path: Path, rows: list[dict]) -> None:

@@ -7,7 +7,8 @@ booleans and convex hulls), measured with trimesh, and written in metres as MuJo
 * ``meshes/NAME_collision_<k>.stl``: convex pieces (< 200 vertices) following the shape,
 * ``NAME.xml``: a standalone Menagerie-style MJCF model with one joint-less body ``NAME``,
   an explicit inertial (volume x density of the visual meshes) and a ``grasp`` site,
-* ``parts.json``: the manifest (mass, inertia, size, rest pose, grasp pose, ...).
+* ``parts.json``: the manifest, the shipped catalog (mass, inertia, size, rest pose, grasp pose, label,
+  grasp rule; the format of every catalog, see twin.scene.catalog).
 
 Frames: every builder works in a *modelling frame* whose z axis points up when the part
 rests on a table, so every ``rest_quat`` is the identity; the *part frame* (the ground-truth
@@ -35,11 +36,39 @@ from twin.scene.parts.export import export_part, write_atomic
 
 DEFAULT_OUT = Path(__file__).resolve().parents[2] / "assets" / "mjcf" / "parts"
 
+#: Catalog labels of the shipped parts (for reports and viewers).
+LABELS: dict[str, str] = {
+    "screwdriver": "screwdriver",
+    "valve": "valve",
+    "tee_valve": "tee valve",
+    "elbow": "stainless steel elbow",
+    "six_port_valve": "6-port valve",
+    "flange_coupling": "flange coupling",
+}
+#: Widths [m] the grasp planner may close on, where a shape demands it (null: the planner's default):
+#: the screwdriver by its handle (not the 6 mm shaft), the elbow across the pipe (not across the L).
+GRASP_RULES: dict[str, dict[str, float | None]] = {
+    "screwdriver": {"min_width": 0.018, "max_width": None},
+    "elbow": {"min_width": None, "max_width": 0.045},
+}
+
+
+def catalog_fields(name: str) -> dict:
+    """The catalog fields of a shipped part beside its measured manifest entry."""
+    return {
+        "label": LABELS[name],
+        "mjcf": f"{name}.xml",
+        "grasp_rule": GRASP_RULES.get(name, {"min_width": None, "max_width": None}),
+    }
+
 
 def generate(out: Path = DEFAULT_OUT) -> dict:
     """Build all parts of PART_CLASSES into ``out``; remove stale part meshes; return manifest."""
     out = Path(out)
-    manifest = {name: export_part(name, BUILDERS[name](), out) for name in PART_CLASSES}
+    manifest = {
+        name: dict(sorted({**export_part(name, BUILDERS[name](), out), **catalog_fields(name)}.items()))
+        for name in PART_CLASSES
+    }
     written = {f"{n}_visual_{m.split(n + '_', 1)[1]}.stl" for n, e in manifest.items() for m in e["materials"]}
     written |= {f"{n}_collision_{k}.stl" for n, e in manifest.items() for k in range(e["collision_pieces"])}
     for stale in sorted((out / "meshes").glob("*.stl")):

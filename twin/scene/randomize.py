@@ -22,7 +22,7 @@ import numpy as np
 
 from twin.errors import ConfigError
 from twin.geometry import mat_to_quat, quat_to_mat
-from twin.scene.catalog import PART_CLASSES, check_class
+from twin.scene.catalog import check_class, part_classes
 from twin.scene.compose import CAMERA_NAME, build_cell_spec, part_prefix
 from twin.seeds import SENSOR_NOISE_TABLE_SEED, rng_for
 
@@ -130,7 +130,7 @@ def pool_classes(classes: Sequence[str], max_parts: int) -> list[str]:
     """
     allowed = [check_class(c) for c in classes]
     if not allowed:
-        raise ConfigError(f"no part classes given; choose from {', '.join(PART_CLASSES)}")
+        raise ConfigError(f"no part classes given; choose from {', '.join(part_classes())}")
     per_class = max_parts if len(allowed) == 1 else min(max_parts, -(-max_parts // len(allowed)) + 2)
     return [c for c in allowed for _ in range(per_class)]
 

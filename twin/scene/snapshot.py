@@ -18,7 +18,7 @@ import numpy as np
 
 from twin.camera import Frame
 from twin.fileio import StagedFolder, write_json_atomic, write_png_atomic
-from twin.scene.catalog import PART_CLASSES
+from twin.scene.catalog import part_info
 
 #: Largest depth a 16-bit millimetre PNG holds [m].
 MAX_DEPTH_PNG = 65.535
@@ -62,7 +62,7 @@ def write_snapshot(
         {
             "instance": i,
             "class": cls,
-            "class_id": PART_CLASSES.index(cls),
+            "class_id": part_info(cls).class_id,
             "T_base_part": np.asarray(T).tolist(),
             "bbox_xywh": box,
             "visible_pixels": pixels,

@@ -25,7 +25,7 @@ from twin.camera import Frame
 from twin.cell.episode import PLACED, EpisodeObserver, EpisodeRecord, PickRecord
 from twin.cell.perception import PartView
 from twin.control.controller import Controller
-from twin.scene.catalog import PART_CLASSES, PART_LABELS
+from twin.scene.catalog import part_classes, part_label
 from twin.scene.compose import ARM_JOINTS
 from twin.viz import blueprint as layout
 from twin.viz.cell import CellLogger
@@ -59,16 +59,16 @@ class SortLogger(EpisodeObserver):
             rec.send_blueprint(layout.sort_blueprint())
         self.cell = CellLogger(sim, rec) if sim is not None else None
         self.tcp_trail: list[np.ndarray] = []
-        self.bins: dict[str, int] = dict.fromkeys(PART_CLASSES, 0)
+        self.bins: dict[str, int] = dict.fromkeys(part_classes(), 0)
         # class ids of the boxes: the catalog's, then any other class a custom detector names, in order seen
-        self.classes: list[str] = list(PART_CLASSES)
+        self.classes: list[str] = list(part_classes())
         self._log_classes()
         for j, name in enumerate(ARM_JOINTS):
             rec.log(f"{layout.JOINTS}/{name}", rr.SeriesLines(colors=[JOINT_COLOURS[j]], names=[name]), static=True)
-        for cls in PART_CLASSES:
+        for cls in part_classes():
             rec.log(
                 f"{layout.BIN_SERIES}/{cls}",
-                rr.SeriesLines(colors=[class_colour(cls)], names=[PART_LABELS[cls]]),
+                rr.SeriesLines(colors=[class_colour(cls)], names=[part_label(cls)]),
                 static=True,
             )
         self._time(0.0)  # empty bins from the start of the clock
@@ -160,7 +160,7 @@ class SortLogger(EpisodeObserver):
     def _log_bins(self) -> None:
         for cls, n in self.bins.items():
             self.rec.log(f"{layout.BIN_SERIES}/{cls}", rr.Scalars(float(n)))
-        rows = "\n".join(f"| {PART_LABELS.get(c, c)} | {n} |" for c, n in self.bins.items())
+        rows = "\n".join(f"| {part_label(c)} | {n} |" for c, n in self.bins.items())
         table = f"| bin | parts |\n|---|---:|\n{rows}\n| **all** | **{sum(self.bins.values())}** |"
         self.rec.log(layout.BIN_TABLE, rr.TextDocument(table, media_type="text/markdown"))
 
