@@ -155,15 +155,18 @@ class SortingCell:
         """Sort until the table is clear or another stop condition holds; returns the episode record."""
         cfg = self.config
         rec = EpisodeRecord()
-        t_wall0, t_sim0 = time.perf_counter(), self.arm.clock()
+        t_wall0 = time.perf_counter()
         failed = SpotCounter(cfg.same_spot)  # failed picks per spot
         set_aside = SpotCounter(cfg.same_spot)  # set-asides of unsure parts per spot they were put down
         failures = 0
         looked_again = False  # whether the last frame was the second look from the observe pose
         self._next_look = None
         self._timer = timer = PhaseTimer(self.arm.clock)
+        # One clock reading opens the episode and its first phase, one closes both: the serial cabinet's clock
+        # runs by itself, so two readings would leave the time between them in no phase.
+        t_sim0 = timer.since
         try:
-            timer.enter("observe")  # before anything takes time: all of the cell's clock lies in some phase
+            timer.enter("observe", at=t_sim0)  # before anything takes time: all of the cell's clock in some phase
             self.controller.open_gripper()
             self.arm.move_to_observe()
             while True:
@@ -231,9 +234,10 @@ class SortingCell:
             self.arm.halt()
             raise
         finally:
-            _add(rec.phases, timer.take())
+            t_sim1 = self.arm.clock()
+            _add(rec.phases, timer.take(at=t_sim1))
             rec.perception_time = self._perception_allowance()
-            rec.sim_time = self.arm.clock() - t_sim0
+            rec.sim_time = t_sim1 - t_sim0
             rec.wall_time = time.perf_counter() - t_wall0
             for o in self.observers:
                 o.on_end(rec)

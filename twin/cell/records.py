@@ -44,10 +44,11 @@ class PhaseTimer:
             self.times[self.phase] = self.times.get(self.phase, 0.0) + now - self.since
         self.phase, self.since = phase, now
 
-    def take(self) -> dict[str, float]:
-        """Time per phase [s] since the last take (the running phase up to now, and it goes on)."""
+    def take(self, at: float | None = None) -> dict[str, float]:
+        """Time per phase [s] since the last take (the running phase up to clock time ``at``, default now, and it
+        goes on)."""
         if self.phase is not None:
-            self.enter(self.phase)
+            self.enter(self.phase, at)
         times, self.times = self.times, {}
         return times
 
