@@ -104,7 +104,7 @@ def text_check(summary: dict) -> str:
     lines = [
         f"{summary['name']}: {'PASSED' if summary['passed'] else 'FAILED'}",
         f"  drops: {d['at_rest']}/{d['trials']} at rest, jitter <= {d['jitter_mm_max']} mm, "
-        f"penetration <= {d['penetration_mm_max']} mm, {d['upright_share'] or 0:.0%} in the rest pose",
+        f"penetration <= {d['penetration_mm_max']} mm, {d['rest_pose_share'] or 0:.0%} in the rest pose",
     ]
     if g["graspable"]:
         lines.append(f"  grasp and hold: {g['held']}/{g['trials']} held, slip <= {g['slip_mm_max']} mm")

@@ -9,9 +9,10 @@ Steps, each with a clear refusal where the mesh cannot be used:
 3. **Units**: ``--units m|mm|cm|in`` or ``auto``, which takes metres or millimetres, whichever makes the
    largest extent a size a sorting cell handles (PLAUSIBLE_EXTENT), and says which it took. An absurd size
    is refused.
-4. **Rest pose and frame**: the most probable resting pose on a flat table (trimesh's stable poses: convex
-   hull and centre of mass), turned so that the longest footprint extent lies along x. The part frame is the
-   centre of the bounding box in that pose (the shipped parts' convention: every ``rest_quat`` is identity).
+4. **Rest pose and frame**: the most probable kind of resting pose on a flat table (trimesh's stable poses
+   from the convex hull and centre of mass, those at one height of the centre of mass summed), turned so
+   that the longest footprint extent lies along x. The part frame is the centre of the bounding box in that
+   pose (the shipped parts' convention: every ``rest_quat`` is identity).
 5. **Visual mesh** simplified to a triangle budget (quadric decimation, fast-simplification).
 6. **Collision**: convex decomposition with CoACD (seeded), V-HACD (vhacdx) if CoACD fails, the convex
    hull as the last resort (said so in the entry).
@@ -233,7 +234,16 @@ def rest_transform(mesh: trimesh.Trimesh) -> np.ndarray:
     """4x4 transform that puts the mesh in its most probable rest pose on a table at z = 0, turned so that its
     longest footprint extent lies along x and centred on its bounding box in x and y."""
     transforms, probabilities = trimesh.poses.compute_stable_poses(mesh, n_samples=1, threshold=0.0)
-    T = np.asarray(transforms[int(np.argmax(probabilities))]) if len(transforms) else np.eye(4)
+    T = np.eye(4)
+    if len(transforms):
+        # Poses the symmetry makes alike (a bolt on any of its head's six flats) share a height of the centre
+        # of mass: the likeliest *kind* of pose wins (a bolt lies on its side, 0.8, more than it stands, 0.19).
+        com = np.append(mesh.center_mass, 1.0)
+        heights = np.round([(np.asarray(t) @ com)[2] * 1000.0 for t in transforms]).astype(int)  # [mm]
+        totals = {h: float(np.sum(np.asarray(probabilities)[heights == h])) for h in set(heights.tolist())}
+        kind = max(totals, key=lambda h: (totals[h], -h))
+        members = np.flatnonzero(heights == kind)
+        T = np.asarray(transforms[members[int(np.argmax(np.asarray(probabilities)[members]))]])
     rested = mesh.copy().apply_transform(T)
     xy = rested.convex_hull.vertices[:, :2]
     # the footprint's minimum-area rectangle has a side along an edge of the footprint's hull

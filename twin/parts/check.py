@@ -27,6 +27,8 @@ SLIP_LIMIT = 0.002  # [m] in the TCP frame over the hold
 LIFT_SHARE = 0.95  # of the commanded lift the part must rise
 JITTER_LIMIT = 0.0005  # [m] over a second at rest
 PENETRATION_LIMIT = 0.002  # [m]
+#: A drop ends in the catalog's kind of rest pose when its frame's height is within this of rest_height [m].
+REST_POSE_TOLERANCE = 0.002
 LIMITS: dict[str, float] = {
     "slip_mm": SLIP_LIMIT * 1000,
     "lift_share": LIFT_SHARE,
@@ -78,7 +80,7 @@ class CheckReport:
                 "settle_time_s_max": max((d["settle_time_s"] for d in rest), default=None),
                 "jitter_mm_max": max((d["jitter_mm"] for d in rest), default=None),
                 "penetration_mm_max": max((d["penetration_mm"] for d in rest), default=None),
-                "upright_share": round(float(np.mean([d["upright"] for d in rest])), 3) if rest else None,
+                "rest_pose_share": round(float(np.mean([d["rest_pose"] for d in rest])), 3) if rest else None,
                 "per_drop": drops,
             },
             "grasp": {
@@ -99,7 +101,6 @@ def drop_trials(name: str, drops: int, seed: int) -> list[dict]:
     from twin.sim.cell import SimCell
 
     info = part_info(name)
-    up_at_rest = np.array([0.0, 0.0, 1.0])
     out: list[dict[str, Any]] = []
     for k in range(drops):
         try:
@@ -114,8 +115,6 @@ def drop_trials(name: str, drops: int, seed: int) -> list[dict]:
         T1 = sim.part_pose(0)
         jitter = float(np.linalg.norm(T1[:3, 3] - T0[:3, 3]))
         penetration = max(penetration, sim.max_part_penetration())
-        # upright: the part frame's z axis (up in the catalog's rest pose) points up within 10 degrees
-        up = T1[:3, :3] @ np.asarray(_rest_up(info.rest_quat))
         out.append(
             {
                 "seed": seed + k,
@@ -123,16 +122,12 @@ def drop_trials(name: str, drops: int, seed: int) -> list[dict]:
                 "settle_time_s": round(settle_time, 3),
                 "jitter_mm": round(jitter * 1000, 4),
                 "penetration_mm": round(penetration * 1000, 4),
-                "upright": bool(up @ up_at_rest > np.cos(np.deg2rad(10.0))),
+                # the kind of pose the catalog's rest pose is: the same height of the part frame (its bounding
+                # box centre) above the table, whichever of the alike faces it lies on
+                "rest_pose": bool(abs(T1[2, 3] - info.rest_height) < REST_POSE_TOLERANCE),
             }
         )
     return out
-
-
-def _rest_up(rest_quat: tuple[float, float, float, float]) -> np.ndarray:
-    from twin.geometry import quat_to_mat
-
-    return quat_to_mat(rest_quat).T @ np.array([0.0, 0.0, 1.0])
 
 
 def grasp_trials(name: str, poses: tuple[tuple[float, float, float], ...] = TRIAL_POSES) -> list[dict]:
@@ -217,7 +212,8 @@ def markdown(report: CheckReport, label: str) -> str:
         f"{drops['at_rest']} of {drops['trials']} drops came to rest; the slowest in {drops['settle_time_s_max']} s "
         f"of simulated time. Over a further second at rest the part moved at most {drops['jitter_mm_max']} mm "
         f"(limit {JITTER_LIMIT * 1000} mm); deepest contact penetration {drops['penetration_mm_max']} mm "
-        f"(limit {PENETRATION_LIMIT * 1000} mm); {drops['upright_share'] or 0:.0%} ended in the catalog's rest pose.",
+        f"(limit {PENETRATION_LIMIT * 1000} mm); {drops['rest_pose_share'] or 0:.0%} ended in the catalog's kind of "
+        "rest pose.",
         "",
         "## Grasp and hold (20 cm lift, 2 s hold)",
         "",
