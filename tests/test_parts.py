@@ -146,6 +146,12 @@ def test_the_catalog_drives_dataset_names_and_the_cells_bins(tmp_path: Path, blo
     assert tuple(layout.bins) == names
     assert layout.bins[block].centre[:2] == pytest.approx(EXTRA_BIN_SLOTS[0])
     assert layout.bin_at(np.array(EXTRA_BIN_SLOTS[0])) == block
+    # the bin behind the robot is out of the camera's view; the pick region beside it still is in view
+    assert layout.camera_clear(np.array([*EXTRA_BIN_SLOTS[0], 0.3]))
+    assert not layout.camera_clear(np.array([0.5, 0.25, 0.3]))
+    assert layout.camera_clear(np.array([0.42, -0.47, 0.3])) == sim_layout(SHIPPED_CLASSES).camera_clear(
+        np.array([0.42, -0.47, 0.3])
+    )
     # fewer than six: only the bins asked for
     two = compile_cell([], bin_classes=["valve", block]).model
     assert sorted(two.body(i).name for i in range(two.nbody) if two.body(i).name.startswith("bin_")) == [

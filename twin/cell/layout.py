@@ -112,10 +112,20 @@ class CellLayout:
 
     def camera_clear(self, tcp_position: np.ndarray) -> bool:
         """Whether the arm with its TCP at ``tcp_position`` [m] is out of the camera's view of the pick
-        region: TCP over a bin row (beyond the bins' inner edge) and at least CLEAR_HEIGHT above the table.
-        Checked for this cell by rendering (tests/test_cell.py); another cell re-checks it the same way."""
-        inner = min(abs(b.centre[1]) - b.half_size[1] for b in self.bins.values()) if self.bins else np.inf
-        return bool(abs(tcp_position[1]) >= inner and tcp_position[2] >= self.table_height + CLEAR_HEIGHT)
+        region: at least CLEAR_HEIGHT above the table, and either over a bin row beside the pick region (beyond
+        those bins' inner edge) or over a bin behind it (the bins a cell with more than six classes adds
+        behind the robot). Checked for this cell by rendering (tests/test_cell.py); another cell re-checks it
+        the same way."""
+        tcp = np.asarray(tcp_position, dtype=float)
+        if tcp[2] < self.table_height + CLEAR_HEIGHT:
+            return False
+        x0, _, y0, y1 = self.pick_region
+        beside = [
+            b for b in self.bins.values() if b.centre[1] - b.half_size[1] >= y1 or b.centre[1] + b.half_size[1] <= y0
+        ]
+        inner = min((abs(b.centre[1]) - b.half_size[1] for b in beside), default=np.inf)
+        behind = [b for b in self.bins.values() if b.centre[0] + b.half_size[0] <= x0 and b not in beside]
+        return bool(abs(tcp[1]) >= inner or any(b.contains(tcp, margin=0.02) for b in behind))
 
     def bin_for(self, cls: str) -> Bin:
         """The bin of class ``cls``; ConfigError naming the cell's bins otherwise."""
