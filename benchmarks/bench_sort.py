@@ -4,7 +4,8 @@ Each episode lays 6-12 random parts (classes uniform; ``--parts MIN MAX`` for an
 is ``--parts 15 20 --piled``, parts resting on each other; the sparse one ``--parts 1 3``) on the simulated
 table, and the loop (``twin.cell``) sorts them with the shipped YOLOv5s-I, the hand-eye calibration made once
 at the start (simulated, REFINED), mink IK and the simulated backend; SimTruth scores where every part ended.
-Episodes run in ``--workers`` processes (one torch thread each); the real-time factor of an episode is its
+Episodes run in ``--workers`` processes (one torch thread each; ``--executor ray`` on a Ray cluster or a Ray
+started here: twin.cell.campaign); the real-time factor of an episode is its
 simulated time over its wall time with the other workers sharing the cores, so on 2 cores and 2 workers each
 loop had about one core.
 
@@ -18,55 +19,23 @@ The summary adds the cell time per phase and the clean picks' median cycle time 
 perception time allowed on the simulated clock beside the measured wall time, and per class the sorted rate.
 
 Run: ``python benchmarks/bench_sort.py [--episodes 100] [--first-seed 10000] [--parts 6 12] [--piled] [--workers 2]
-[--weights FILE] [--cell-config FILE] [--json FILE] [--no-record]``
+[--executor local|ray] [--ray-address ADDR] [--weights FILE] [--cell-config FILE] [--json FILE] [--no-record]``
 """
 
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import os
 import statistics
 import sys
 import tempfile
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import record  # noqa: E402
-
-_detector = None
-
-
-def _init_worker(threads: int, weights: str | None) -> None:
-    global _detector
-    import torch
-
-    from twin.detect import SHIPPED_WEIGHTS
-    from twin.detect.infer import Detector
-
-    torch.set_num_threads(threads)
-    _detector = Detector.from_checkpoint(weights or SHIPPED_WEIGHTS)
-
-
-def _episode(job: tuple[int, str, int, int, dict]) -> dict:
-    from twin.cell.config import CellConfig
-    from twin.cell.simulated import random_classes, run_sim_episode
-
-    seed, calibration, lo, hi, piled, settings = job
-    t0 = time.perf_counter()
-    try:
-        classes = random_classes(seed, lo, hi)
-        config = CellConfig.from_json(settings)
-        ep = run_sim_episode(
-            classes, seed=seed, detector=_detector, calibration=Path(calibration), config=config, piled=piled
-        )
-    except Exception as exc:  # an episode that fails is a result too: count it, keep going
-        return {"seed": seed, "crashed": f"{type(exc).__name__}: {exc}", "wall_s": time.perf_counter() - t0}
-    return {"seed": seed, "episode": ep, "wall_s": time.perf_counter() - t0}
 
 
 def main() -> None:
@@ -76,6 +45,8 @@ def main() -> None:
     ap.add_argument("--parts", type=int, nargs=2, default=(6, 12), metavar=("MIN", "MAX"), help="parts per table")
     ap.add_argument("--piled", action="store_true", help="parts may rest on each other (the dense table)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--executor", choices=("local", "ray"), default="local", help="where the episodes run")
+    ap.add_argument("--ray-address", help="Ray cluster (auto, ray://HOST:PORT; default: a Ray started here)")
     ap.add_argument("--weights", type=Path, help="detector checkpoint (default: the shipped YOLOv5s-I)")
     ap.add_argument("--cell-config", type=Path, help="cell settings file (twin run --cell-config)")
     ap.add_argument("--json", type=Path, help="write every episode's record and truth here")
@@ -84,33 +55,43 @@ def main() -> None:
 
     from twin.calib.simulated import calibrate_handeye_sim
     from twin.calib.store import save_calibration
+    from twin.cell.campaign import EpisodeJob, run_campaign
     from twin.cell.config import CellConfig
     from twin.cell.report import summarise
+    from twin.executor import TaskDone, make_executor
     from twin.fileio import write_json_atomic
 
     settings = CellConfig.load(args.cell_config).to_json() if args.cell_config else {}
     weights = str(args.weights) if args.weights else None
-    with tempfile.TemporaryDirectory() as tmp:
+    done = 0
+
+    def progress(outcome) -> None:
+        nonlocal done
+        done += 1
+        if isinstance(outcome, TaskDone):
+            ep, wall = outcome.result.episode, outcome.result.wall_s
+            status = (
+                f"{ep.truth.correct}/{len(ep.classes)} correct, {ep.record.placed} placed in "
+                f"{len(ep.record.picks)} attempts, {ep.record.sim_time:.0f} s sim / {wall:.1f} s wall"
+            )
+        else:
+            status = f"crashed twice: {outcome.error}"
+        print(f"[{done}/{args.episodes}] seed {outcome.key}: {status}", file=sys.stderr, flush=True)
+
+    with tempfile.TemporaryDirectory() as tmp, make_executor(args.executor, args.workers, args.ray_address) as ex:
         calibration = Path(tmp) / "calibration.json"
         cal, *_ = calibrate_handeye_sim(seed=0)
         save_calibration(calibration, cal)
         seeds = range(args.first_seed, args.first_seed + args.episodes)
+        jobs = [EpisodeJob(s, str(calibration), tuple(args.parts), args.piled, settings) for s in seeds]
         t0 = time.perf_counter()
-        ctx = mp.get_context("spawn")  # no EGL context across a fork
-        with ProcessPoolExecutor(args.workers, mp_context=ctx, initializer=_init_worker, initargs=(1, weights)) as pool:
-            results = []
-            jobs = [(s, str(calibration), *args.parts, args.piled, settings) for s in seeds]
-            for i, r in enumerate(pool.map(_episode, jobs)):
-                results.append(r)
-                ep = r.get("episode")
-                status = r.get("crashed") or (
-                    f"{ep.truth.correct}/{len(ep.classes)} correct, {ep.record.placed} placed in "
-                    f"{len(ep.record.picks)} attempts, {ep.record.sim_time:.0f} s sim / {r['wall_s']:.1f} s wall"
-                )
-                print(f"[{i + 1}/{args.episodes}] seed {r['seed']}: {status}", file=sys.stderr, flush=True)
+        campaign = run_campaign(jobs, ex, weights=args.weights, on_result=progress)
         total_wall = time.perf_counter() - t0
-    episodes = [r["episode"] for r in results if "episode" in r]
-    crashed = [{"seed": r["seed"], "error": r["crashed"]} for r in results if "crashed" in r]
+    if campaign.interrupted:
+        print(f"interrupted: {len(campaign.results)} episodes finished, nothing recorded", file=sys.stderr)
+        sys.exit(130)
+    episodes = campaign.episodes
+    crashed = campaign.crashed_dicts()
     summary = summarise([e.record for e in episodes], [e.truth for e in episodes])
     rtf = [e.record.sim_time / e.record.wall_time for e in episodes if e.record.wall_time > 0]
     t = summary["truth"]
@@ -124,6 +105,7 @@ def main() -> None:
         "cell_config": str(args.cell_config) if args.cell_config else "defaults",
         "seeds": [args.first_seed, args.first_seed + args.episodes - 1],
         "workers": args.workers,
+        "executor": args.executor,
         "crashed": crashed,
         **summary,
         "real_time_factor_median_episode": round(statistics.median(rtf), 2) if rtf else None,

@@ -63,6 +63,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except TwinError as exc:
         print(f"twin {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        # the tasks not started were cancelled (twin.executor); every file written so far is whole
+        print(
+            f"twin {args.command}: interrupted; what finished is kept (the same command resumes a dataset)",
+            file=sys.stderr,
+        )
+        return 130
     text = getattr(args, "summary_text", None)  # commands with a readable summary; --json has the figures
     if to_stdout or not text:  # one JSON document on stdout, nothing else there
         print(json.dumps(summary, indent=2))

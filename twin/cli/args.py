@@ -26,6 +26,31 @@ def check_class_names(names: list[str] | None) -> list[str] | None:
     return None if names is None else [check_class(n) for n in names]
 
 
+def add_executor_flags(p: argparse.ArgumentParser, what: str) -> None:
+    """``--executor local|ray`` and ``--ray-address``: where the command's independent tasks run (twin.executor)."""
+    from twin.executor import EXECUTORS
+
+    p.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="local",
+        help=f"where the {what} run: local (a process pool of --workers, the default) or ray (pip install 'twin[ray]')",
+    )
+    p.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="with --executor ray: the cluster (auto, or ray://HOST:PORT); default: a Ray started on this machine "
+        "with --workers CPUs",
+    )
+
+
+def executor_from_args(args: argparse.Namespace, workers: int):
+    """The twin.executor.Executor the flags of :func:`add_executor_flags` ask for."""
+    from twin.executor import make_executor
+
+    return make_executor(args.executor, workers, args.ray_address)
+
+
 CLASSES_HELP = "part classes (default: every class of the catalog, see 'twin parts list')"
 
 

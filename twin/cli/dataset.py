@@ -8,9 +8,11 @@ from pathlib import Path
 
 from twin.cli.args import (
     CLASSES_HELP,
+    add_executor_flags,
     add_parts_dir_flag,
     add_progress_flag,
     check_class_names,
+    executor_from_args,
     random_seed,
     show_progress,
     whole_number,
@@ -55,7 +57,11 @@ def cmd_generate(args: argparse.Namespace) -> dict:
     shard = parse_shard(args.shard) if args.shard else None
     if args.bop and shard:
         raise ConfigError("--bop exports a whole dataset, not a shard; merge the shards, then 'twin dataset bop DIR'")
-    summary = generate_dataset(args.out, config, workers=args.workers, shard=shard, progress=show_progress(args))
+    from twin.executor import default_workers
+
+    workers = args.workers if args.workers is not None else default_workers()
+    with executor_from_args(args, workers) as executor:
+        summary = generate_dataset(args.out, config, shard=shard, progress=show_progress(args), executor=executor)
     if args.bop and summary["complete"]:
         from twin.data.bop import export_bop
 
@@ -118,6 +124,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--classes", nargs="+", metavar="CLASS", help=CLASSES_HELP)
     add_parts_dir_flag(p)
     p.add_argument("--workers", type=whole_number, help="renderer processes (default: all cores)")
+    add_executor_flags(p, "scenes")
     p.add_argument("--shard", metavar="I/N", help="make only shard I of N (0-based); merge shards with 'merge'")
     p.add_argument("--views-per-scene", type=whole_number, default=4, help="images per settled pile (default 4)")
     p.add_argument("--max-parts", type=whole_number, default=15, help="most parts in an image (default 15)")

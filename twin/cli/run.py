@@ -9,9 +9,11 @@ import sys
 from pathlib import Path
 
 from twin.cli.args import (
+    add_executor_flags,
     add_parts_dir_flag,
     add_progress_flag,
     check_class_names,
+    executor_from_args,
     fraction,
     int_at_least,
     random_seed,
@@ -136,7 +138,14 @@ def _summary_text(summary: dict) -> str:
     from twin.cell.report import format_summary
 
     files = "\n".join(f"  {f}" for f in summary.get("files", []))
-    return format_summary(summary) + (f"\nWritten:\n{files}" if files else "")
+    head = ""
+    if "per_episode" in summary:  # a campaign (--episodes N)
+        head = (
+            f"Campaign: {summary['episodes_finished']} of {summary['episodes']} episodes finished on "
+            f"{summary['executor']}" + (" (interrupted)" if summary["interrupted"] else "") + "\n"
+        )
+        head += "".join(f"  crashed twice: seed {c['seed']}: {c['error']}\n" for c in summary["crashed"])
+    return head + format_summary(summary) + (f"\nWritten:\n{files}" if files else "")
 
 
 def _recording(args, app_id: str, output: _Output, files: list[Path]):
@@ -237,11 +246,72 @@ def cmd_run(args: argparse.Namespace) -> dict:
         from twin.cell.layout import CellLayout
 
         layout = CellLayout.load(args.layout)
+    if args.episodes > 1:
+        return _campaign(args)
     with _output(args, RUN_FILES) as output:
         detector = load_detector(args.weights)  # default: the shipped YOLOv5s-I
         if args.camera == "sim":
             return _sim_episode(args, detector, args.calibration, args.backend, "twin run", output)
         return _real_episode(args, detector, layout, output)
+
+
+def _campaign(args: argparse.Namespace) -> dict:
+    """``--episodes N``: seeds SEED..SEED+N-1 on the simulated cell, one task each on --executor (a local pool
+    of --workers by default, or Ray), one summary; --out gets report.md, --json the figures."""
+    from twin.cell.campaign import EpisodeJob, campaign_summary, run_campaign
+    from twin.errors import ConfigError
+    from twin.executor import TaskDone
+
+    if args.camera != "sim" or args.backend != "sim":
+        raise ConfigError(
+            "--episodes runs campaigns on the simulated cell: --backend sim --camera sim (a real cell sorts one table "
+            "at a time; the serial backend's emulator runs in real time)"
+        )
+    for flag in ("rerun", "view"):
+        if getattr(args, flag):
+            raise ConfigError(f"--{flag} records one episode: leave it out with --episodes {args.episodes}")
+    if not Path(args.calibration).is_file():
+        raise ConfigError(f"no hand-eye calibration file {args.calibration} (make one with `twin calibrate handeye`)")
+    classes = check_class_names(args.classes)
+    parts = (args.parts, args.parts) if args.parts else (6, 12)
+    settings = _config(args).to_json()
+    calibration = str(Path(args.calibration).resolve())  # one path for every worker
+    seeds = range(args.seed, args.seed + args.episodes)
+    jobs = [EpisodeJob(s, calibration, parts, args.piled, settings, tuple(classes) if classes else None) for s in seeds]
+    from tqdm import tqdm
+
+    with _output(args, ("report.md",)) as output, executor_from_args(args, args.workers) as executor:
+        print(f"twin: {args.episodes} episodes on {executor.describe()}", file=sys.stderr)
+        bar = tqdm(total=len(jobs), unit="episode", desc="twin run", disable=not show_progress(args))
+
+        def progress(outcome) -> None:
+            bar.update(1)
+            if isinstance(outcome, TaskDone):
+                e = outcome.result.episode
+                bar.set_postfix_str(f"seed {e.seed}: {e.truth.correct}/{len(e.classes)} sorted")
+            else:
+                bar.write(f"twin: seed {outcome.key} crashed twice: {outcome.error}", file=sys.stderr)
+
+        try:
+            campaign = run_campaign(jobs, executor, weights=args.weights, on_result=progress)
+        finally:
+            bar.close()
+        summary = {
+            "command": "run",
+            "episodes": args.episodes,
+            "seeds": [args.seed, args.seed + args.episodes - 1],
+            "executor": executor.describe(),
+            "workers": args.workers,
+            **campaign_summary(campaign),
+        }
+        if args.out is not None:
+            from twin.cell.report import FrameKeeper, write_report
+
+            assert output.staged is not None
+            title = f"twin run: {args.episodes} episodes"
+            written = write_report(output.staged.staging, summary, FrameKeeper(), title=title)
+            summary["files"] = [str(output.staged.published(f)) for f in written]
+    return summary
 
 
 def _check_backend(args: argparse.Namespace) -> None:
@@ -357,6 +427,7 @@ def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     from twin.control.backends import BACKENDS  # light: keeps `twin --help` fast
+    from twin.executor import default_workers
 
     r = sub.add_parser(
         "run",
@@ -386,6 +457,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument(
         "--layout", type=Path, help="cell layout JSON of a real cell (pick region, bins; default: the sim's)"
     )
+    r.add_argument(
+        "--episodes",
+        type=int_at_least(1),
+        default=1,
+        help="simulated episodes, seeds SEED..SEED+N-1, run in parallel on --executor; one summary (default 1)",
+    )
+    r.add_argument(
+        "--workers", type=int_at_least(1), default=default_workers(), help="with --episodes: worker processes"
+    )
+    add_executor_flags(r, "episodes (with --episodes)")
     _common(r, Path("out/run"))
     r.set_defaults(func=cmd_run, summary_text=_summary_text)
     d = sub.add_parser(

@@ -1,19 +1,16 @@
 """Generate a dataset: plan the scenes, skip finished images (resume), render the rest with one renderer
 per worker process, and write the final files when the dataset (or shard) is complete.
 
-Workers are started with the 'spawn' method: an EGL context must not cross a fork. Each worker renders
-whole scenes and writes their files itself, so PNG encoding runs in parallel too; the parent only
-counts and shows progress.
+Each scene is a task of an executor (twin.executor: a local spawn pool by default, or Ray): a worker
+renders whole scenes and writes their files itself, so PNG encoding runs in parallel too; the parent only
+counts and shows progress. On Ray the output folder must be one path that every worker sees (a shared
+folder); the files are the same bytes whichever executor wrote them.
 """
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 from twin.data.config import DatasetConfig
@@ -27,6 +24,7 @@ from twin.data.layout import (
 )
 from twin.data.splits import assign_splits
 from twin.errors import ConfigError, OutputError
+from twin.executor import Executor, LocalExecutor, TaskDone, default_workers, worker_env
 
 Task = tuple[int, list[int]]  # (scene, views still to render)
 
@@ -48,14 +46,12 @@ def plan(config: DatasetConfig, done: set[int], shard: tuple[int, int] | None = 
 _worker: dict = {}
 
 
-def _init_worker(identity: dict, root: str, splits: list[str], single_thread_gl: bool = False) -> None:
-    if single_thread_gl:
-        # Several renderer processes share the cores: one rasteriser thread each (Mesa llvmpipe) beats
-        # every process spawning a thread per core.
-        os.environ["LP_NUM_THREADS"] = "1"
+def _init_worker(identity: dict, root: str, splits: list[str]) -> None:
     # MUJOCO_GL is set: importing this module ran twin/__init__.py before MuJoCo loads
     from twin.data.render import DatasetRenderer
 
+    if "renderer" in _worker:  # a Ray worker reused for another dataset
+        _worker.pop("renderer").close()
     config = DatasetConfig.from_identity(identity)
     _worker.update(renderer=DatasetRenderer(config), root=Path(root), splits=splits, config=config)
 
@@ -77,14 +73,6 @@ def _render_task(task: Task) -> list[tuple[int, int]]:
 # ---- parent side --------------------------------------------------------------------------------
 
 
-def default_workers() -> int:
-    """All cores this process may use."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 def generate_dataset(
     out: Path,
     config: DatasetConfig,
@@ -94,24 +82,30 @@ def generate_dataset(
     progress: bool = True,
     max_scenes: int | None = None,
     on_image: Callable[[int], None] | None = None,
+    executor: Executor | None = None,
 ) -> dict:
     """Write (or resume) the dataset ``config`` into ``out``.
 
     Args:
         out: Output folder: new, empty, or holding this very dataset (finished images are skipped).
         config: The dataset settings.
-        workers: Renderer processes (default: all cores); 1 renders in this process.
+        workers: Renderer processes of the local executor (default: all cores); 1 renders in this process.
         shard: (i, n): make only scenes s with s % n == i (merge the shards with twin.data.merge).
         progress: Show a tqdm progress bar on stderr.
         max_scenes: Stop after this many scenes (for benchmarks and tests of interrupted runs).
         on_image: Called with each finished image index (in completion order).
+        executor: Where the scenes render (default: a local pool of ``workers``); a scene that fails twice
+            raises an OutputError naming it after the rest have finished (re-running resumes).
 
     Returns:
         A JSON-ready summary: images written and skipped, split counts, boxes, timing.
     """
-    workers = default_workers() if workers is None else workers
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ConfigError(f"workers must be a whole number >= 1, got {workers!r}")
+    if executor is None:
+        workers = default_workers() if workers is None else workers
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ConfigError(f"workers must be a whole number >= 1, got {workers!r}")
+        executor = LocalExecutor(min(workers, max(len(plan(config, set(), shard)), 1)))
+    workers = executor.workers
     out = Path(out)
     prepare_folder(out, config, shard)
     stale = remove_stale_temporaries(out)
@@ -126,8 +120,9 @@ def generate_dataset(
     from tqdm import tqdm
 
     bar = tqdm(total=total, unit="img", desc="twin dataset", disable=not progress, dynamic_ncols=True)
+    failed: list[str] = []
     try:
-        for results in _run(tasks, config, out, splits, min(workers, max(len(tasks), 1))):
+        for results in _run(tasks, config, out, splits, executor, failed):
             for index, n_boxes in results:
                 written += 1
                 boxes += n_boxes
@@ -137,6 +132,11 @@ def generate_dataset(
     finally:
         bar.close()
     elapsed = time.perf_counter() - t0
+    if failed:
+        raise OutputError(
+            f"{len(failed)} scene(s) failed twice ({'; '.join(failed[:5])}); the other images are written, re-run the "
+            "same command to retry the rest"
+        )
     missing = len(check_complete_for_shard(out, config, shard))
     summary = {
         "command": "dataset",
@@ -145,6 +145,7 @@ def generate_dataset(
         "seed": config.seed,
         "shard": list(shard) if shard else None,
         "workers": workers,
+        "executor": executor.name,
         "images_written": written,
         "images_skipped": len(done) if shard is None else sum(1 for i in done if _in_shard(i, config, shard)),
         "boxes_written": boxes,
@@ -171,35 +172,29 @@ def check_complete_for_shard(out: Path, config: DatasetConfig, shard: tuple[int,
 
 
 def _run(
-    tasks: list[Task], config: DatasetConfig, out: Path, splits: list[str], workers: int
+    tasks: list[Task], config: DatasetConfig, out: Path, splits: list[str], executor: Executor, failed: list[str]
 ) -> Iterator[list[tuple[int, int]]]:
-    """Yield each task's results, rendering in this process (1 worker) or in a spawn pool."""
+    """Yield each scene's results as it finishes; a scene that failed twice goes into ``failed``."""
     if not tasks:
         return
-    if workers == 1:
-        _init_worker(config.identity(), str(out), splits)
-        try:
-            for task in tasks:
-                yield _render_task(task)
-        finally:
+    env = worker_env()
+    if executor.workers > 1 or executor.name != "local":
+        # Several renderer processes share the cores: one rasteriser thread each (Mesa llvmpipe) beats
+        # every process spawning a thread per core.
+        env["LP_NUM_THREADS"] = "1"
+    setup_args = (config.identity(), str(out.resolve()), splits)
+    outcomes = executor.run(_render_task, tasks, setup=_init_worker, setup_args=setup_args, env=env, key=_scene)
+    try:
+        for outcome in outcomes:
+            if isinstance(outcome, TaskDone):
+                yield outcome.result
+            else:
+                failed.append(f"scene {outcome.key}: {outcome.error}")
+    finally:
+        outcomes.close()
+        if executor.name == "local" and executor.workers == 1 and "renderer" in _worker:
             _worker.pop("renderer").close()
-        return
-    # concurrent.futures rather than multiprocessing.Pool: a worker that dies (out of memory, a GL crash)
-    # raises BrokenProcessPool here instead of hanging the run.
-    init = (config.identity(), str(out), splits, True)
-    with ProcessPoolExecutor(
-        workers, mp_context=mp.get_context("spawn"), initializer=_init_worker, initargs=init
-    ) as pool:
-        pending = {pool.submit(_render_task, task) for task in tasks}
-        try:
-            while pending:
-                finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for future in finished:
-                    yield future.result()
-        except BrokenProcessPool as exc:
-            raise OutputError(
-                f"a renderer process died ({exc}); finished images are kept, re-run the same command to resume"
-            ) from exc
-        finally:
-            for future in pending:
-                future.cancel()
+
+
+def _scene(task: Task) -> int:
+    return task[0]
