@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import signal
 import subprocess
@@ -119,16 +120,32 @@ def test_ray_dataset_is_byte_identical_to_the_local_one(tmp_path, local_ray) -> 
     assert len(local) > 20 and local == remote
 
 
-def test_ray_episodes_equal_the_local_ones(tmp_path, local_ray) -> None:
-    calibration = tmp_path / "calibration.json"
+@pytest.fixture(scope="module")
+def calibration(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("cal") / "calibration.json"
     record, *_ = calibrate_handeye_sim(seed=0)
-    save_calibration(calibration, record)
+    save_calibration(path, record)
+    return path
+
+
+def test_ray_episodes_equal_the_local_ones(calibration, local_ray) -> None:
     jobs = [EpisodeJob(seed, str(calibration), (1, 1)) for seed in range(40, 44)]
     local = run_campaign(jobs, LocalExecutor(2))
     remote = run_campaign(jobs, RayExecutor(2))
     assert not local.crashed and not remote.crashed and len(local.results) == 4
     assert [comparable(e) for e in local.episodes] == [comparable(e) for e in remote.episodes]
     assert sum(e.truth.correct for e in local.episodes) >= 4  # the episodes did sort parts
+
+
+def test_twin_run_episodes_summarises_a_campaign(calibration, tmp_path) -> None:
+    out, summary_file = tmp_path / "campaign", tmp_path / "campaign.json"
+    argv = ["run", "--episodes", "2", "--seed", "40", "--parts", "1", "--workers", "2", "--no-progress"]
+    assert main([*argv, "--calibration", str(calibration), "--out", str(out), "--json", str(summary_file)]) == 0
+    summary = json.loads(summary_file.read_text())
+    assert summary["episodes_finished"] == 2 and summary["crashed"] == [] and not summary["interrupted"]
+    assert [r["seed"] for r in summary["per_episode"]] == [40, 41] and summary["truth"]["parts"] == 2
+    assert summary["placed"] == sum(r["placed"] for r in summary["per_episode"])
+    assert "2 episodes" in (out / "report.md").read_text()
 
 
 def test_a_crashing_episode_is_reported_with_its_seed(tmp_path) -> None:
