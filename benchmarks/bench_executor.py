@@ -98,7 +98,10 @@ def main() -> None:
 
     config = DatasetConfig(num=args.num, seed=11)
     cost = scene_cost(config, scenes=4)
-    ray.init(num_cpus=args.workers, include_dashboard=False, log_to_driver=False)
+    from twin.executor import worker_env
+
+    env = worker_env(("MUJOCO_GL", "TWIN_PARTS_DIR", "PYTHONPATH"))  # Ray's workers run this checkout too
+    ray.init(num_cpus=args.workers, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
     rates: dict[str, dict[str, list[float]]] = {"local": {"img": [], "ep": []}, "ray": {"img": [], "ep": []}}
     episode_walls: list[float] = []
     try:
