@@ -148,6 +148,15 @@ def test_twin_run_episodes_summarises_a_campaign(calibration, tmp_path) -> None:
     assert "2 episodes" in (out / "report.md").read_text()
 
 
+def test_ctrl_c_in_a_campaign_keeps_the_episodes_that_finished(calibration) -> None:
+    def interrupt(outcome) -> None:
+        raise KeyboardInterrupt  # as Ctrl-C arriving while the first result is handled
+
+    jobs = [EpisodeJob(seed, str(calibration), (1, 1)) for seed in (40, 41, 42)]
+    campaign = run_campaign(jobs, LocalExecutor(1), on_result=interrupt)
+    assert campaign.interrupted and [e.seed for e in campaign.episodes] == [40] and not campaign.crashed
+
+
 def test_a_crashing_episode_is_reported_with_its_seed(tmp_path) -> None:
     missing = tmp_path / "no-calibration.json"
     campaign = run_campaign([EpisodeJob(3, str(missing), (1, 1))], LocalExecutor(1))
