@@ -465,11 +465,8 @@ def test_run_replaces_out_whole_and_keeps_it_when_nothing_was_saved(tmp_path: Pa
     # failures with nothing saved, and a second Ctrl-C: the previous folder stays exactly as it was
     for fail in ("before", "interrupt"):
         fake_cell(FakeEpisode(frames=1, fail=fail))
-        if fail == "interrupt":
-            with pytest.raises(KeyboardInterrupt):
-                main([*argv, "--json", str(out / "summary.json")])
-        else:
-            assert main([*argv, "--json", str(out / "summary.json")]) == 2
+        status = main([*argv, "--json", str(out / "summary.json")])
+        assert status == (130 if fail == "interrupt" else 2)  # 130: the shell's status of a command Ctrl-C ended
         assert _tree(out) == saved
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
     capsys.readouterr()

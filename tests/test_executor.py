@@ -168,7 +168,10 @@ def test_ctrl_c_stops_a_dataset_keeps_finished_images_and_resumes(tmp_path) -> N
     out = tmp_path / "ds"
     cmd = [sys.executable, "-m", "twin.cli", "dataset", "--out", str(out), "--num", "40", "--seed", "2"]
     cmd += ["--views-per-scene", "1", "--workers", "2", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    # SIGINT handled as in a terminal even when this suite runs in the background (a shell starts background
+    # jobs with SIGINT ignored, and Python then keeps it ignored)
+    restore = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, preexec_fn=restore)
     deadline = time.time() + 120
     while time.time() < deadline and len(layout.finished_images(out)) < 2 and proc.poll() is None:
         time.sleep(0.05)
