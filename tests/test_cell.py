@@ -258,7 +258,7 @@ def test_short_episode_clears_the_table_into_the_right_bins(detector, calibratio
 
 
 def test_same_loop_through_the_serial_backend(detector, calibration):
-    ep = run_sim_episode(THREE, seed=1, detector=detector, calibration=calibration, backend="serial", time_scale=8.0)
+    ep = run_sim_episode(THREE, seed=1, detector=detector, calibration=calibration, backend="serial", time_scale=4.0)
     assert ep.record.stop_reason == "table clear"
     assert ep.truth.final == THREE
     # the cabinet's clock runs by itself: no time is added for the detections, it showed on that clock
