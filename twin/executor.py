@@ -173,13 +173,14 @@ class LocalExecutor(Executor):
         env = dict(env or {})
         if not tasks:
             return
-        if self.workers == 1:
+        processes = min(self.workers, len(tasks))
+        if processes == 1:
             yield from self._inline(fn, tasks, setup, setup_args, env, key)
             return
         # concurrent.futures rather than multiprocessing.Pool: a worker that dies (out of memory, a GL crash)
         # raises BrokenProcessPool here instead of hanging the run.
         pool = ProcessPoolExecutor(
-            min(self.workers, len(tasks)),
+            processes,
             mp_context=mp.get_context("spawn"),
             initializer=_local_init,
             initargs=(setup, setup_args, env),

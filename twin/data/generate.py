@@ -23,7 +23,7 @@ from twin.data.layout import (
     write_image,
 )
 from twin.data.splits import assign_splits
-from twin.errors import ConfigError, OutputError
+from twin.errors import OutputError
 from twin.executor import Executor, LocalExecutor, TaskDone, default_workers, worker_env
 
 Task = tuple[int, list[int]]  # (scene, views still to render)
@@ -100,11 +100,8 @@ def generate_dataset(
     Returns:
         A JSON-ready summary: images written and skipped, split counts, boxes, timing.
     """
-    if executor is None:
-        workers = default_workers() if workers is None else workers
-        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise ConfigError(f"workers must be a whole number >= 1, got {workers!r}")
-        executor = LocalExecutor(min(workers, max(len(plan(config, set(), shard)), 1)))
+    if executor is None:  # LocalExecutor checks the number and uses no more processes than scenes
+        executor = LocalExecutor(default_workers() if workers is None else workers)
     workers = executor.workers
     out = Path(out)
     prepare_folder(out, config, shard)
@@ -178,7 +175,7 @@ def _run(
     if not tasks:
         return
     env = worker_env()
-    if executor.workers > 1 or executor.name != "local":
+    if min(executor.workers, len(tasks)) > 1 or executor.name != "local":
         # Several renderer processes share the cores: one rasteriser thread each (Mesa llvmpipe) beats
         # every process spawning a thread per core.
         env["LP_NUM_THREADS"] = "1"
@@ -192,7 +189,7 @@ def _run(
                 failed.append(f"scene {outcome.key}: {outcome.error}")
     finally:
         outcomes.close()
-        if executor.name == "local" and executor.workers == 1 and "renderer" in _worker:
+        if "renderer" in _worker:  # rendered in this process (one local worker)
             _worker.pop("renderer").close()
 
 
