@@ -425,6 +425,25 @@ def test_stop_mid_motion_brakes_short_of_the_target():
         assert ctrl.wait_until_reached(20.0)
 
 
+def test_the_clock_and_the_waits_are_the_cabinets():
+    """On a cabinet at a quarter of real time, status().time is its clock and a wait's timeout runs on it:
+    a move waited for its planned duration + 0.3 s is reached, though that takes 4x as long on the wall."""
+    with emulator(time_scale=0.25) as emu, host(emu.url) as ctrl:
+        t0, sim0, wall0 = ctrl.status().time, emu.snapshot()["time"], time.monotonic()
+        sent = ctrl.move_joints(ctrl.read_joints() + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.3]))
+        assert 0.2 < sent.duration < 1.0
+        assert ctrl.wait_until_reached(sent.duration + 0.3)
+        t1, sim1, wall1 = ctrl.status().time, emu.snapshot()["time"], time.monotonic()
+        assert t1 - t0 == pytest.approx(sim1 - sim0, abs=0.05)  # the cabinet's time, not the host's
+        assert wall1 - wall0 > 3.0 * sent.duration
+        # a wait that cannot be met ends on the cabinet's clock: 0.1 s of it is 0.4 s of the host's
+        ctrl.move_joints(READY, speed=0.3)
+        t_wait = time.monotonic()
+        assert not ctrl.wait_until_reached(0.1)
+        assert 0.3 < time.monotonic() - t_wait < 2.0
+        ctrl.stop()
+
+
 # ---- the audit of the serial path ---------------------------------------------------------------
 
 

@@ -452,7 +452,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=1.0,
         help="--backend serial --camera sim: the emulated cabinet's time per wall second (default 1: real "
-        "time; the loop's cell time is the host's clock, as on a real cell)",
+        "time; the loop's cell time is the cabinet's clock, as on a real cell, so above 1 the host's computing "
+        "takes that many times longer in cell time)",
     )
     r.add_argument(
         "--layout", type=Path, help="cell layout JSON of a real cell (pick region, bins; default: the sim's)"

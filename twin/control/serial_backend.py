@@ -53,7 +53,7 @@ from twin.control.protocol.messages import (
 )
 from twin.control.safety import N_JOINTS, MotionLimits
 from twin.control.serial_port import HostLink, close_quietly, handshake_lost_message, open_port
-from twin.control.slow_moves import MoveTiming
+from twin.control.slow_moves import CabinetClock, MoveTiming
 from twin.control.trajectory import JointTrajectory
 from twin.control.waypoint_stream import StreamPump, WaypointStream, stream_batches
 from twin.errors import CabinetFaultError, ConfigError, ProtocolError, SafetyLimitError, SerialLinkError
@@ -72,6 +72,13 @@ STREAM_POLL_PERIOD = 0.05
 #: hundred ms.
 SIM_CELL_WATCHDOG = 2.0
 SIM_CELL_ALLOWANCE = 0.2
+#: ... and the reply budget [s] of its requests: the emulator runs in a thread of the host's process, which a
+#: loaded 2-core machine can keep from answering a Ping for a second.
+SIM_CELL_REPLY_BUDGET = 2.0
+#: A wait on the cabinet's clock also ends after ``WAIT_WALL_FACTOR x timeout`` (at least ``timeout +
+#: WAIT_WALL_MIN``) [s] of the host's clock: a cabinet whose clock stands or crawls must not hang the host.
+WAIT_WALL_FACTOR = 20.0
+WAIT_WALL_MIN = 5.0
 
 
 class SerialController(Controller):
@@ -90,6 +97,9 @@ class SerialController(Controller):
         clear_faults: On connect, also clear latched faults other than watchdog / host disconnect.
         reply_budget: Shortest time [s] a request keeps trying before it fails (0.6 s: a reply stall of
             0.3 s costs time, not the move); 0 gives exactly ``1 + retries`` tries.
+
+    The backend's clock (``status().time``, the timeouts of the waits) is the cabinet's where the protocol
+    reports status (its uptime, twin.control.slow_moves.CabinetClock), else the host's monotonic clock.
 
     Attributes:
         slow_moves: One line per move of this session that took far longer than planned (also in
@@ -114,7 +124,9 @@ class SerialController(Controller):
     ) -> SimCellDrive:
         """This backend on the simulated cell: a cabinet emulator (twin.control.emulator) drives ``sim`` on a
         loopback socket, ``time_scale`` simulated seconds per wall second, with ``faults`` on its link drawn
-        from ``seed``; the controller talks to it over the twin protocol. The camera takes the emulator's lock."""
+        from ``seed``; the controller talks to it over the twin protocol. The camera takes the emulator's lock.
+        The emulator stands in for a real-time cabinet: its clock waits for a host that cannot stream at
+        ``time_scale`` x real time (``wait_for_host``)."""
         from twin.control.emulator import CabinetConfig, CabinetEmulator
 
         emulator = stack.enter_context(
@@ -124,9 +136,11 @@ class SerialController(Controller):
                 config=CabinetConfig(watchdog_timeout=SIM_CELL_WATCHDOG),
                 faults=tuple(faults),
                 seed=seed,
+                wait_for_host=True,
             )
         )
-        return SimCellDrive(cls(emulator.url, allowance=SIM_CELL_ALLOWANCE), emulator.lock)
+        controller = cls(emulator.url, allowance=SIM_CELL_ALLOWANCE, reply_budget=SIM_CELL_REPLY_BUDGET)
+        return SimCellDrive(controller, emulator.lock)
 
     def __init__(
         self,
@@ -169,6 +183,7 @@ class SerialController(Controller):
         self._link: CabinetLink | None = None
         self._host: HostLink | None = None
         self._t0 = time.monotonic()
+        self._cabinet_clock = CabinetClock()
         self._pump: StreamPump | None = None  # one per session (started when it has work: streams, heartbeats)
         self._pump_stop = threading.Event()
         self._target: np.ndarray | None = None
@@ -184,6 +199,7 @@ class SerialController(Controller):
         self._target = None
         self.slow_moves = []
         self.cleared_in_session = []
+        self._cabinet_clock = CabinetClock(start=self._cabinet_clock.now)  # runs on across a reconnect
         self._link = CabinetLink(
             port,
             self.protocol,
@@ -290,6 +306,7 @@ class SerialController(Controller):
         status = self._link_request(ReadStatus())
         assert isinstance(status, CabinetStatus)
         self.last_status = status
+        self._cabinet_clock.see(status.uptime)
         return status
 
     def _moving_flag(self) -> bool:
@@ -399,7 +416,12 @@ class SerialController(Controller):
 
     def _wait_until_reached(self, timeout: float, tolerance: float) -> bool:
         self._raise_pump_error()
-        deadline = time.monotonic() + timeout
+        # ``timeout`` on the cabinet's clock where STATUS reports it (from the first poll, at once), with a
+        # backstop on the host's; the host's clock alone otherwise
+        reports = self.protocol.reports_status
+        start = time.monotonic()
+        deadline = start + (max(timeout * WAIT_WALL_FACTOR, timeout + WAIT_WALL_MIN) if reports else timeout)
+        cabinet_deadline: float | None = None
         next_stream_poll = 0.0
         while True:
             streaming = self._streaming()
@@ -407,6 +429,8 @@ class SerialController(Controller):
             if self.protocol.reports_status and (not streaming or now >= next_stream_poll):
                 next_stream_poll = now + STREAM_POLL_PERIOD
                 status = self._status()
+                if cabinet_deadline is None:
+                    cabinet_deadline = self._cabinet_clock.now + timeout
                 self._check_fault(status)
                 q = np.asarray(status.q)
                 target = self._target if self._target is not None else q
@@ -424,6 +448,8 @@ class SerialController(Controller):
                     return True
             self._raise_pump_error()  # the stream failed meanwhile: say so now, not at the deadline
             if time.monotonic() >= deadline:
+                return False
+            if cabinet_deadline is not None and self._cabinet_clock.now >= cabinet_deadline:
                 return False
             time.sleep(self.poll_period)
 
@@ -463,7 +489,14 @@ class SerialController(Controller):
         return float(reply.width)
 
     def _clock(self) -> float:
-        return time.monotonic() - self._t0
+        """The cabinet's clock [s] (a STATUS; the last reading when the link fails) where the protocol reports
+        status, else the host's monotonic clock since this controller was made."""
+        if not self.protocol.reports_status:
+            return time.monotonic() - self._t0
+        if self._link is not None and not self._broken:
+            with contextlib.suppress(SerialLinkError):
+                self._status()
+        return self._cabinet_clock.now
 
     def _faults(self) -> tuple[str, ...]:
         status = self.last_status

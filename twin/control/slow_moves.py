@@ -1,4 +1,9 @@
-"""Moves that take far longer than planned: the serial backend's timing of each move on the cabinet's clock.
+"""The serial backend's time on the cabinet's clock: the clock itself (:class:`CabinetClock`) and the moves that
+take far longer than planned (:class:`MoveTiming`).
+
+The host waits on the cabinet's clock, not its own: on a real cabinet the two run together, and an emulated
+cabinet that runs faster or slower than real time (its time scale, a loaded host) is then waited for by its
+own time, so a motion is never taken for blocked because the emulator fell behind the host's clock.
 
 A seized or blocked joint that still crawls to its target (too little travel to trip the cabinet's
 following-error monitor) is reached in the end, only far too late; the host flags such a move so that its
@@ -19,6 +24,35 @@ SLOW_MOVE_FACTOR = 2.0
 SLOW_MOVE_MARGIN = 0.5
 #: The cabinet's uptime in STATUS is uint32 milliseconds: it wraps after this many seconds.
 UPTIME_WRAP = 2**32 / 1000.0
+
+
+class CabinetClock:
+    """The cabinet's clock [s] of a session: its STATUS uptime unwrapped (uint32 ms wraps every
+    :data:`UPTIME_WRAP` s), counted from ``start`` at the first STATUS seen (a reconnect passes the last
+    session's reading, so the clock runs on)."""
+
+    def __init__(self, start: float = 0.0):
+        self.start = float(start)
+        self._first: float | None = None
+        self._last = 0.0
+        self._wraps = 0
+
+    def see(self, uptime: float) -> float:
+        """Take a STATUS reply's ``uptime`` [s]; returns :attr:`now`."""
+        uptime = float(uptime)
+        if self._first is None:
+            self._first = uptime
+        elif uptime < self._last:  # the cabinet's uptime only goes forward: it wrapped
+            self._wraps += 1
+        self._last = uptime
+        return self.now
+
+    @property
+    def now(self) -> float:
+        """The clock [s] at the last STATUS seen (``start`` before the first)."""
+        if self._first is None:
+            return self.start
+        return self.start + self._last + self._wraps * UPTIME_WRAP - self._first
 
 
 @dataclass
