@@ -86,6 +86,75 @@ def test_stream_underrun_holds_then_continues(cabinet):
     np.testing.assert_allclose(cabinet.sim.arm_qpos, pts[-1], atol=2e-3)
 
 
+def test_underrun_is_flagged_and_status_targets_the_last_queued_waypoint(cabinet):
+    q0 = cabinet.sim.arm_qpos
+    t = np.arange(0, 17) * 0.008
+    pts = [tuple(q0 + np.array([0.1, 0, 0, 0, 0, 0]) * k / 16) for k in range(17)]
+    cabinet.handle(StreamWaypoints(tuple(t[:9]), tuple(pts[:9]), start=True))
+    assert not cabinet.waiting_for_waypoints
+    run(cabinet, 0.2)
+    assert cabinet.waiting_for_waypoints
+    cabinet.handle(StreamWaypoints(tuple(t[9:]), tuple(pts[9:]), end=True))
+    assert not cabinet.waiting_for_waypoints
+    np.testing.assert_allclose(cabinet.status().q_target, pts[-1], atol=1e-9)
+    run(cabinet, 0.5)
+    assert not cabinet.waiting_for_waypoints  # an ended trajectory never waits
+
+
+def _starved_emulator(cell, wait_for_host: bool) -> tuple[CabinetEmulator, list]:
+    """An emulator (not serving: its loop's steps are driven by hand, wall time 0 now; close() it) whose
+    cabinet holds the first half of a 0.128 s trajectory without its END."""
+    cell.reset()
+    emu = CabinetEmulator(cell, time_scale=4.0, wait_for_host=wait_for_host)
+    q0 = cell.arm_qpos
+    t = np.arange(0, 17) * 0.008
+    pts = [tuple(q0 + np.array([0.1, 0, 0, 0, 0, 0]) * k / 16) for k in range(17)]
+    emu.cabinet.handle(StreamWaypoints(tuple(t[:9]), tuple(pts[:9]), start=True))
+    emu._pace = (0.0, float(cell.data.time))
+    return emu, [StreamWaypoints(tuple(t[9:]), tuple(pts[9:]), end=True), pts[-1]]
+
+
+def test_an_emulator_that_waits_for_its_host_stands_its_clock_while_starved(cell):
+    emu, (rest, q_end) = _starved_emulator(cell, wait_for_host=True)
+    emu.close()  # only its link: the loop's steps are driven here
+    t0 = float(cell.data.time)
+    emu._advance(0.1)  # 0.4 s of cabinet time asked for; the queue runs dry after 0.064 s
+    t_dry = float(cell.data.time)
+    assert t_dry - t0 == pytest.approx(0.064, abs=2 * emu.cabinet.dt)
+    emu._advance(0.3)  # the host is late: the clock stands
+    assert float(cell.data.time) == t_dry and emu.stats.waits_for_host == 1
+    emu.cabinet.handle(rest)
+    emu._advance(0.35)  # fed again at wall 0.35: paced on from there, the 0.25 s it stood not made up
+    assert float(cell.data.time) == t_dry
+    emu._advance(0.45)
+    assert float(cell.data.time) - t_dry == pytest.approx(0.4, abs=2 * emu.cabinet.dt)
+    assert emu.stats.waited_for_host == pytest.approx(0.25)
+    np.testing.assert_allclose(cell.arm_qpos, q_end, atol=2e-3)
+
+
+def test_an_emulator_that_does_not_wait_holds_the_arm_on_a_running_clock(cell):
+    emu, _ = _starved_emulator(cell, wait_for_host=False)
+    emu.close()
+    t0 = float(cell.data.time)
+    emu._advance(0.1)
+    assert float(cell.data.time) - t0 == pytest.approx(0.4, abs=2 * emu.cabinet.dt)
+    assert emu.cabinet.waiting_for_waypoints and emu.stats.waits_for_host == 0
+
+
+def test_cabinet_clock_unwraps_the_uptime_and_runs_on_across_sessions():
+    from twin.control.slow_moves import UPTIME_WRAP, CabinetClock
+
+    clock = CabinetClock()
+    assert clock.now == 0.0
+    assert clock.see(UPTIME_WRAP - 1.0) == 0.0  # counted from the first STATUS
+    assert clock.see(UPTIME_WRAP - 0.5) == pytest.approx(0.5)
+    assert clock.see(0.25) == pytest.approx(1.25)  # the uint32 ms wrapped
+    assert clock.see(2.0) == pytest.approx(3.0)
+    again = CabinetClock(start=clock.now)  # a reconnect
+    assert again.now == pytest.approx(3.0) and again.see(77.0) == pytest.approx(3.0)
+    assert again.see(78.5) == pytest.approx(4.5)
+
+
 def test_stop_brakes_within_the_acceleration_limits(cabinet):
     q0 = cabinet.sim.arm_qpos
     cabinet.handle(MoveJoints(tuple(q0 + np.array([2.0, 0, 0, 0, 0, 0])), 3.0))

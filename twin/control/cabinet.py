@@ -268,6 +268,7 @@ class VirtualCabinet:
             self._wp_q = np.vstack([self._wp_q[keep:], points])
             self._ended = request.end
             self.state = CabinetState.MOVING
+            self.q_final = self._wp_q[-1].copy()  # STATUS's target: the last waypoint queued
         return QueueState(self.queued, float(self._wp_t[-1]))
 
     def _gripper(self, request: Gripper) -> Reply:
@@ -288,6 +289,12 @@ class VirtualCabinet:
     def trajectory_active(self) -> bool:
         """Whether the setpoint is still following queued waypoints (or waiting for more)."""
         return bool(len(self._wp_t)) and (not self._ended or self._t < self._wp_t[-1])
+
+    @property
+    def waiting_for_waypoints(self) -> bool:
+        """Whether the trajectory has reached its last queued waypoint before the host sent its END (an
+        underrun: the setpoint holds there until more come)."""
+        return bool(len(self._wp_t)) and not self._ended and self._t >= self._wp_t[-1]
 
     @property
     def queued(self) -> int:

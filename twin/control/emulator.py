@@ -67,6 +67,10 @@ class EmulatorStats:
     faults_injected: dict[str, int] = field(default_factory=dict)
     watchdog_trips: int = 0
     sessions: int = 0
+    #: With ``wait_for_host``: times the cabinet's clock stood for an unfed trajectory, and the wall time [s]
+    #: it stood (the host could not stream at the time scale asked).
+    waits_for_host: int = 0
+    waited_for_host: float = 0.0
 
 
 class CabinetEmulator:
@@ -84,6 +88,12 @@ class CabinetEmulator:
         seed: Seed of the fault generator (twin.seeds: its root stream, or the stream a SeedSequence names);
             None: fresh entropy, so faults with a rate strike differently on every run.
         session_log: Optional twin.control.session_log.SessionLog that records the wire traffic.
+        wait_for_host: While a trajectory has run out of waypoints before its END, let the cabinet's clock
+            (and its physics) stand until the host sends more, instead of holding the arm on a running
+            clock as a real cabinet does. For an emulator run faster than real time as a stand-in for a
+            real-time cabinet, which a host keeps fed with 1.5 s of motion to spare: a host that cannot
+            stream at ``time_scale`` x real time (a loaded machine) then costs wall time, not the motion.
+            Counted in ``stats.waits_for_host`` / ``stats.waited_for_host``.
     """
 
     def __init__(
@@ -99,6 +109,7 @@ class CabinetEmulator:
         baudrate: int | None = None,
         seed: int | np.random.SeedSequence | None = None,
         session_log: object | None = None,
+        wait_for_host: bool = False,
     ):
         if transport not in ("socket", "pty"):
             raise ConfigError(f"unknown emulator transport {transport!r}; choose 'socket' or 'pty'")
@@ -121,6 +132,9 @@ class CabinetEmulator:
         self.byte_time = BITS_PER_BYTE / baudrate if baudrate else 0.0
         self.rng = rng_for(seed)
         self.session_log = session_log
+        self.wait_for_host = bool(wait_for_host)
+        self._pace = (0.0, 0.0)  # (wall, cabinet) time [s] the cabinet's clock is paced from
+        self._stood_since: float | None = None  # wall time [s] the clock began to stand for the host
         self.transport = SocketTransport("127.0.0.1", port) if transport == "socket" else PtyTransport()
         self.url = self.transport.url
         self.stats = EmulatorStats()
@@ -197,8 +211,7 @@ class CabinetEmulator:
 
     def _run(self) -> None:
         try:
-            wall0 = time.monotonic()
-            sim0 = float(self.sim.data.time)
+            self._pace = (time.monotonic(), float(self.sim.data.time))
             while not self._stop.is_set():
                 now = time.monotonic()
                 due = [t for t, _ in self._outbox] + [t for t, _ in self._inbox]
@@ -215,7 +228,7 @@ class CabinetEmulator:
                 with self.lock:
                     self._process_inbox(now)
                     self._flush_outbox(now)
-                    self._advance(wall0, sim0, now)
+                    self._advance(now)
                     self._watchdog(now)
         except BaseException as exc:  # surfaced by serve_forever / error; a test sees it
             self._error = exc
@@ -325,13 +338,25 @@ class CabinetEmulator:
             if self.session_log is not None:
                 self.session_log.wire("cabinet->host", data)  # type: ignore[attr-defined]
 
-    def _advance(self, wall0: float, sim0: float, now: float) -> None:
+    def _advance(self, now: float) -> None:
+        """Step the cabinet to where its clock should be at wall time ``now`` [s] (at most 500 steps a turn)."""
+        if self._stood_since is not None:
+            if self.cabinet.waiting_for_waypoints:
+                return
+            self.stats.waited_for_host += now - self._stood_since
+            self._stood_since = None
+            self._pace = (now, float(self.sim.data.time))  # pace on from here: the time it stood is not made up
+        wall0, sim0 = self._pace
         target = sim0 + (now - wall0) * self.time_scale
         n = int((target - self.sim.data.time) / self.cabinet.dt)
         if n <= 0:
             return
         n = min(n, 500)  # never spiral: a slow machine just runs the cabinet slower than asked
         for _ in range(n):
+            if self.wait_for_host and self.cabinet.waiting_for_waypoints:
+                self.stats.waits_for_host += 1
+                self._stood_since = now
+                return
             self._motion_faults()
             self.cabinet.step()
 
