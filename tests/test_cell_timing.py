@@ -137,3 +137,32 @@ def test_a_free_move_that_reaches_its_goal_but_keeps_swinging_counts_as_arrived_
     with pytest.raises(MotionError, match="did not finish the retreat motion"):
         stuck.run("retreat", move)
     assert not stuck.unsettled
+
+
+class BusySender(SwingingArm):
+    """A controller stand-in on a clock of its own (a cabinet) on which sending a trajectory takes ``cost``
+    [s]: the host's checks and the first batch. It arrives exactly when the wait it is given ends, if
+    that is at least the trajectory's duration after it started."""
+
+    def __init__(self, cost: float):
+        super().__init__(0.0)
+        self.cost, self.started = cost, None
+
+    def move_joints(self, trajectory, *, speed=1.0):
+        self.t += self.cost
+        self.started = self.t
+        return super().move_joints(trajectory, speed=speed)
+
+    def wait_until_reached(self, timeout, *, tolerance=1e-3):
+        self.t += timeout
+        return self.t >= self.started + self.sent.duration
+
+
+def test_a_motion_is_timed_from_when_it_was_sent_on_a_clock_that_runs_while_the_host_sends() -> None:
+    move = plan_joint_move(READY_QPOS, READY_QPOS + 0.2, LIMITS.qd_max, LIMITS.qdd_max)
+    config = CellConfig()
+    ctrl = BusySender(cost=2 * config.blocked_after)  # longer than a descent is given past its end
+    arm = CellArm(ctrl, cell_ik(), sim_layout(), config, [], READY_QPOS)
+    running = arm.start("descend", move)
+    assert running.started == ctrl.started  # trajectory time 0: once sent, not before the checks
+    assert arm.finish(running, may_block=True)  # so the descent had its whole time, and is not blocked

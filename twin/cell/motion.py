@@ -32,7 +32,8 @@ AT_OBSERVE = 1e-3
 
 @dataclass(frozen=True)
 class Running:
-    """A motion sent by :meth:`CellArm.start`: its name, what the controller took, the clock [s] when sent."""
+    """A motion sent by :meth:`CellArm.start`: its name, what the controller took, the clock [s] once sent
+    (its trajectory's time 0, at most one reading late)."""
 
     name: str
     sent: SentMotion
@@ -88,12 +89,14 @@ class CellArm:
     def start(self, name: str, trajectory: JointTrajectory, *, speed: float | None = None) -> Running:
         """Send ``trajectory`` (the ``name`` motion) and return at once; :meth:`finish` waits for it."""
         cfg = self.config
-        t0 = self.clock()
         try:
             sent = self.controller.move_joints(trajectory, speed=cfg.speed if speed is None else speed)
         except SafetyLimitError as exc:
             raise MotionError(f"the {name} motion was refused by the safety layer: {exc}") from exc
-        return Running(name, sent, t0)
+        # read once it is sent: on a clock of its own (a cabinet) the checks and the send take time, and a
+        # reading from before would put the trajectory's points early (a frame taken "out of view" while
+        # the arm is still in it, a descent blocked that had not yet had its time)
+        return Running(name, sent, self.clock())
 
     def finish(self, running: Running, *, may_block: bool = False, tolerance: float | None = None) -> bool:
         """Wait for a motion from :meth:`start` to arrive (within ``tolerance`` [rad]; default as :meth:`run`
