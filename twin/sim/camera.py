@@ -180,8 +180,12 @@ class SimCamera(Camera):
             self._gl.free()
 
     def __del__(self) -> None:
-        with contextlib.suppress(Exception):  # at interpreter exit EGL may already be torn down
+        # at interpreter exit EGL (and even this module's globals, contextlib among them) may already be
+        # torn down: a plain try, which needs no module
+        try:  # noqa: SIM105 - contextlib.suppress may be gone by then
             self.close()
+        except Exception:
+            pass
 
     # ---- internals ----------------------------------------------------------------------------
 
