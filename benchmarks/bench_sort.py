@@ -74,6 +74,8 @@ def main() -> None:
                 f"{ep.truth.correct}/{len(ep.classes)} correct, {ep.record.placed} placed in "
                 f"{len(ep.record.picks)} attempts, {ep.record.sim_time:.0f} s sim / {wall:.1f} s wall"
             )
+            if ep.record.stop_reason != "table clear":
+                status += f"; stopped: {ep.record.stop_reason}"
         else:
             status = f"crashed twice: {outcome.error}"
         print(f"[{done}/{args.episodes}] seed {outcome.key}: {status}", file=sys.stderr, flush=True)

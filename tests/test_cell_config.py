@@ -104,3 +104,9 @@ def test_run_reads_a_settings_file_and_flags_override_it(tmp_path) -> None:
     path.write_text(json.dumps({"grip_forse": 30.0}))
     with pytest.raises(ConfigError, match="grip_forse"):
         _config(build_parser().parse_args(["run", "--cell-config", str(path)]))
+
+
+def test_a_switch_takes_true_or_false_only():
+    assert CellConfig.from_json({"topple_standing": False}).topple_standing is False
+    with pytest.raises(ConfigError, match="topple_standing must be true or false, got the number 1"):
+        CellConfig.from_json({"topple_standing": 1})

@@ -216,3 +216,13 @@ def still_there(view: PartView, occupied_now: np.ndarray) -> bool:
     cells = hm.to_base_xy(rows, cols)
     dist, _ = cKDTree(np.asarray(occupied_now, dtype=float)).query(cells, distance_upper_bound=STILL_THERE_RADIUS)
     return float(np.isfinite(dist).mean()) >= STILL_THERE_FRACTION
+
+
+def stands_up(cls: str, top: float) -> bool:
+    """Whether a part of class ``cls`` whose highest point is ``top`` [m] above the table stands on end: an
+    elongated part (longest extent at least twice its height lying down) whose top is above the middle of
+    its lying height and its length (a screwdriver on its handle). Such a part is pushed over when no grasp
+    is free (:meth:`twin.cell.motion.CellArm.push_over`): lying, it is graspable."""
+    info = part_info(cls)
+    longest, lying = max(info.size), 2.0 * info.rest_height
+    return longest >= 2.0 * lying and top >= 0.5 * (longest + lying)

@@ -100,6 +100,13 @@ class CellConfig:
         unhook_height: TCP height [m] above the table to which the gripper goes down to put a caught part
             down (the finger tips 1 cm above it: a part between or under the fingers rests on the table).
         unhook_slide: Distance [m] the open fingers then slide along the closing axis, away from the part.
+        topple_standing: Whether [true/false] to push over a part that stands on end and has no free grasp
+            (:func:`twin.cell.choice.stands_up`) instead of leaving it on the table.
+        topple_start: Distance [m] from a standing part's centre at which the closed fingers go down to
+            push it over (:func:`twin.cell.placing.push_direction`).
+        topple_height: Height of the push as a fraction (0, 1] of the standing part's top above the table (above
+            its centre of mass, so it tips instead of sliding).
+        topple_push: Distance [m] the fingers travel past the part's centre.
         perception_time: Time [s] from a frame's capture until its detections are ready on the cell's computer,
             allowed on the clock of a backend that stands still while the host computes (the synchronous
             simulation; other clocks run on by themselves), and the time the loop plans with when it takes
@@ -165,6 +172,10 @@ class CellConfig:
     max_unhook_attempts: int = 2
     unhook_height: float = 0.02
     unhook_slide: float = 0.03
+    topple_standing: bool = True
+    topple_start: float = 0.05
+    topple_height: float = 0.6
+    topple_push: float = 0.06
     perception_time: float = 0.25
     # when a motion has arrived, is blocked, or failed
     blocked_after: float = 0.6
@@ -216,6 +227,10 @@ class CellConfig:
                 values[name] = _class_thresholds(value, what)
             elif isinstance(default, tuple):
                 values[name] = finite_numbers(value, len(default), f"{what} [min, max]")
+            elif isinstance(default, bool):
+                if not isinstance(value, bool):
+                    raise ConfigError(f"{what} must be true or false, got {json_kind(value)}")
+                values[name] = value
             elif isinstance(default, int):
                 if not (is_number(value) and isinstance(value, int)):
                     raise ConfigError(f"{what} must be a whole number, got {json_kind(value)}")
@@ -296,6 +311,10 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "max_unhook_attempts": _NOT_NEGATIVE,
     "unhook_height": _POSITIVE,
     "unhook_slide": _NOT_NEGATIVE,
+    "topple_standing": (lambda v: isinstance(v, bool), "true or false"),
+    "topple_start": _POSITIVE,
+    "topple_height": (lambda v: 0 < v <= 1, "a fraction in (0, 1]"),
+    "topple_push": _NOT_NEGATIVE,
     "perception_time": _NOT_NEGATIVE,
     "blocked_after": _POSITIVE,
     "motion_timeout": _POSITIVE,

@@ -59,6 +59,7 @@ from twin.control.ik import ArmIK
 from twin.control.motions import PickPlan, plan_pick
 from twin.control.trajectory import JointTrajectory
 from twin.errors import CameraError, MotionError, UnreachableError
+from twin.scene.catalog import part_info
 from twin.sim.robot_spec import READY_QPOS
 
 
@@ -143,6 +144,7 @@ class SortingCell:
         self.bin_fill = BinFill()
         self._stop = threading.Event()
         self._next_look: Look | None = None  # a frame taken over the bins while the arm rose from a release
+        self._standing: list[PartView] = []  # parts of the last choice standing on end with no free grasp
         self._timer = PhaseTimer(self.arm.clock)
 
     def stop(self) -> None:
@@ -189,6 +191,8 @@ class SortingCell:
                     looked_again = True
                     continue
                 looked_again = False
+                if chosen is None and self._push_over_standing(look, failed, rec):
+                    continue
                 if chosen is None:
                     rec.left = left
                     rec.stop_reason = "table clear" if not left else f"{len(left)} part(s) left that cannot be sorted"
@@ -288,6 +292,7 @@ class SortingCell:
         without neighbours (the detector is surest about a part on its own).
         """
         cfg = self.config
+        self._standing = []
         found = choice.candidates(look.views, failed, set_aside, cfg)
         left = list(found.left)
         q = self.controller.read_joints()
@@ -296,7 +301,11 @@ class SortingCell:
                 assert v.height_map is not None  # choice.screen_views keeps only views with a height map
                 grasp = self.planner.plan(v.height_map, v.detection.class_name, self.layout.table_height)
                 if grasp is None:
-                    left.append(left_entry(v, "no free grasp"))
+                    top = float(v.position[2]) - self.layout.table_height
+                    standing = cfg.topple_standing and choice.stands_up(v.detection.class_name, top)
+                    left.append(left_entry(v, "standing on end, no free grasp" if standing else "no free grasp"))
+                    if standing:
+                        self._standing.append(v)
                     continue
                 spot = None
                 if setting_aside:
@@ -322,6 +331,33 @@ class SortingCell:
                     continue
                 return Choice(v, grasp, plan, spot), left
         return None, left
+
+    def _push_over_standing(self, look: Look, failed: SpotCounter, rec: EpisodeRecord) -> bool:
+        """Push over the first part of the last :meth:`_choose` that stands on end with no free grasp and
+        has a free direction to fall in (``topple_standing``); whether one was pushed. The push counts as a
+        failed attempt at the part's spot, so one that stays standing is left after
+        ``max_attempts_per_part``."""
+        if not self._standing:
+            return False
+        occupied = self.perception.occupied_xy(look.frame)
+        for v in self._standing:
+            length = max(part_info(v.detection.class_name).size)
+            d = placing.push_direction(v.position, length, occupied, self.layout, self.config)
+            if d is None:
+                continue
+            self._timer.enter("recovery")
+            try:
+                self.arm.push_over(v.position, d, float(v.position[2]))
+            except UnreachableError:
+                continue
+            failed.add(v.position)
+            rec.toppled += 1
+            self._next_look = None
+            if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
+                self._timer.enter("observe")
+                self.arm.move_to_observe()
+            return True
+        return False
 
     def _free_spot(self, frame: Frame, exclude: np.ndarray | None = None) -> np.ndarray | None:
         """A free spot of the pick region in ``frame`` [m] (:func:`twin.cell.placing.free_spot`)."""

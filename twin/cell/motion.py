@@ -294,6 +294,56 @@ class CellArm:
             if not self.run("lift", move, may_block=True):
                 self.stop()
 
+    def push_over(self, position: np.ndarray, direction: np.ndarray, top: float) -> bool:
+        """Push over a part standing at ``position`` [m] whose top is at height ``top`` [m] (base frame) in
+        the horizontal unit ``direction`` (:func:`twin.cell.placing.push_direction`): close the fingers (a
+        compact pusher), go down ``topple_start`` before the part to ``topple_height`` of its height above
+        the table, move straight through it to ``topple_push`` past its centre, rise straight up and open.
+        False if the way down was blocked (the arm backed off; nothing was pushed); UnreachableError, before
+        anything moves, where the push cannot be reached."""
+        cfg, ctrl, lim = self.config, self.controller, self.controller.limits
+        d = np.r_[np.asarray(direction, dtype=float)[:2], 0.0]
+        p = np.r_[np.asarray(position, dtype=float)[:2], 0.0]
+        table = self.layout.table_height
+        z = table + cfg.topple_height * (top - table)
+        q = ctrl.read_joints()
+        # closed, the fingers are a square block: any yaw pushes alike, so the one nearest the wrist's
+        yaw = float(np.arctan2(d[1], d[0]))
+        T_start = self.nearest_yaw(top_down_pose(p - d * cfg.topple_start + [0, 0, z], yaw), q)
+        plan = plan_pick(
+            self.ik,
+            q,
+            T_start,
+            lim,
+            clearance=top - z + cfg.approach_clearance,
+            speed=cfg.speed,
+            tcp_speed=cfg.tcp_speed,
+        )
+        T_end = T_start.copy()
+        T_end[:3, 3] += d * (cfg.topple_start + cfg.topple_push)
+        line = {"speed": cfg.back_off_speed, "tcp_speed": cfg.tcp_speed, "dt": lim.command_period}
+        # planned before anything moves: an UnreachableError leaves the arm where it is
+        push = plan_cartesian_line(self.ik, T_start, T_end, plan.descend.end, lim.qd_max, lim.qdd_max, **line)
+        ctrl.close_gripper(cfg.grip_force)
+        self.wait("close", timeout=cfg.settle_time + cfg.close_margin, may_block=True)
+        if not self.run("descend", plan.approach.then(plan.descend), may_block=True):
+            self.back_off(plan.descend.start)
+            return False
+        if not self.run("push", push, may_block=True):
+            self.stop()  # it met more than the part: leave it there
+        here = ctrl.read_tcp_pose()
+        up = here.copy()
+        up[2, 3] = max(top, here[2, 3]) + cfg.approach_clearance
+        try:
+            rise = plan_cartesian_line(self.ik, here, up, ctrl.read_joints(), lim.qd_max, lim.qdd_max, **line)
+        except UnreachableError:
+            rise = self.move_to(plan.descend.start, cfg.back_off_speed)
+        if not self.run("lift", rise, may_block=True):
+            self.stop()
+        ctrl.open_gripper()
+        self.wait("release", may_block=True)
+        return True
+
     def at_observe(self) -> bool:
         """Whether the arm is at the observe pose (within ``free_tolerance`` per joint)."""
         q = self.controller.read_joints()

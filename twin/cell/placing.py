@@ -165,3 +165,46 @@ def free_spot(
         i = int(np.argmin(d))
         r, c = rows[i], cols[i]
     return np.array([x0 + (c + 0.5) * cell, y0 + (r + 0.5) * cell, layout.table_height])
+
+
+#: Directions a standing part may be pushed in (every 45 degrees) and the half-width [m] of the corridor it
+#: falls along (wider than the parts are thick lying down).
+PUSH_DIRECTIONS = 8
+FALL_HALF_WIDTH = 0.03
+
+
+def push_direction(
+    position: np.ndarray, length: float, occupied_xy: np.ndarray, layout: CellLayout, config: CellConfig
+) -> np.ndarray | None:
+    """The horizontal unit direction in which to push over a part standing at ``position`` [m] (base frame)
+    that is ``length`` [m] long, or None when no direction will do.
+
+    The push starts ``config.topple_start`` before the part, where the closed fingers go down: that spot
+    must lie in the pick region and be free (no point of ``occupied_xy`` (N, 2) [m] within
+    ``FALL_HALF_WIDTH``, the part's own points excepted) and the part's length along the direction must
+    stay in the pick region. Of those, the direction whose fall corridor (``FALL_HALF_WIDTH`` either side,
+    from the part's foot to its length) holds the fewest points, and among equals the one towards the
+    middle of the pick region (the part falls onto free table, not against its neighbours or out of reach).
+    """
+    p = np.asarray(position, dtype=float)[:2]
+    pts = np.asarray(occupied_xy, dtype=float).reshape(-1, 2)
+    x0, x1, y0, y1 = layout.pick_region
+    middle = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    towards_middle = (middle - p) / max(float(np.linalg.norm(middle - p)), 1e-9)
+    rel = pts - p
+    own = np.linalg.norm(rel, axis=1) < config.topple_start - FALL_HALF_WIDTH  # the part's own footprint
+    best: tuple[tuple[int, float], np.ndarray] | None = None
+    for k in range(PUSH_DIRECTIONS):
+        a = 2 * np.pi * k / PUSH_DIRECTIONS
+        d = np.array([np.cos(a), np.sin(a)])
+        start, end = p - d * config.topple_start, p + d * length
+        if not (layout.in_pick_region(start) and layout.in_pick_region(end)):
+            continue
+        if np.any(~own & (np.linalg.norm(pts - start, axis=1) < FALL_HALF_WIDTH)):
+            continue
+        along, across = rel @ d, np.abs(rel @ np.array([-d[1], d[0]]))
+        in_fall = int(np.sum(~own & (along > 0) & (along < length) & (across < FALL_HALF_WIDTH)))
+        key = (in_fall, -float(d @ towards_middle))
+        if best is None or key < best[0]:
+            best = (key, d)
+    return None if best is None else best[1]

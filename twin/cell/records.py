@@ -133,6 +133,7 @@ class EpisodeRecord:
         perception_wall: Wall-clock time [s] of each frame's detection and localisation on this computer.
         gripper_checks: Frames taken at the check pose to look for a part caught on the gripper.
         caught: Checks that found one.
+        toppled: Parts standing on end that were pushed over (they had no free grasp standing).
         perception_time: The time [s] the loop allowed on the cell's clock for each frame's detections when
             that clock stands still while the host computes (the synchronous simulation), else 0.
     """
@@ -150,6 +151,7 @@ class EpisodeRecord:
     perception_time: float = 0.0
     gripper_checks: int = 0
     caught: int = 0
+    toppled: int = 0
 
     @property
     def placed(self) -> int:
@@ -172,6 +174,7 @@ class EpisodeRecord:
             "perception_time_s": self.perception_time,
             "gripper_checks": self.gripper_checks,
             "caught": self.caught,
+            "toppled": self.toppled,
         }
 
 
