@@ -285,14 +285,29 @@ class CellArm:
         aside[:3, 3] += cfg.unhook_slide * np.sign(side or 1.0) * here[:3, 1]
         up = aside.copy()
         up[2, 3] = self.ik.forward(plan.lift.end)[2, 3]
-        line = {"speed": cfg.back_off_speed, "tcp_speed": cfg.tcp_speed, "dt": lim.command_period}
         for T_from, T_to in ((here, aside), (aside, up)):
-            try:
-                move = plan_cartesian_line(self.ik, T_from, T_to, ctrl.read_joints(), lim.qd_max, lim.qdd_max, **line)
-            except UnreachableError:
-                move = self.move_to(plan.lift.end, cfg.back_off_speed)
-            if not self.run("lift", move, may_block=True):
-                self.stop()
+            self._slow_line(T_from, T_to, plan.lift.end)
+
+    def _slow_line(self, T_from: np.ndarray, T_to: np.ndarray, q_fallback: np.ndarray) -> None:
+        """A straight TCP line from ``T_from`` to ``T_to`` at ``back_off_speed`` (a joint move to
+        ``q_fallback`` where the line cannot be reached) that may meet resistance: stopped where it does."""
+        cfg, ctrl, lim = self.config, self.controller, self.controller.limits
+        try:
+            move = plan_cartesian_line(
+                self.ik,
+                T_from,
+                T_to,
+                ctrl.read_joints(),
+                lim.qd_max,
+                lim.qdd_max,
+                speed=cfg.back_off_speed,
+                tcp_speed=cfg.tcp_speed,
+                dt=lim.command_period,
+            )
+        except UnreachableError:
+            move = self.move_to(q_fallback, cfg.back_off_speed)
+        if not self.run("lift", move, may_block=True):
+            self.stop()
 
     def push_over(self, position: np.ndarray, direction: np.ndarray, top: float) -> bool:
         """Push over a part standing at ``position`` [m] whose top is at height ``top`` [m] (base frame) in
@@ -334,12 +349,7 @@ class CellArm:
         here = ctrl.read_tcp_pose()
         up = here.copy()
         up[2, 3] = max(top, here[2, 3]) + cfg.approach_clearance
-        try:
-            rise = plan_cartesian_line(self.ik, here, up, ctrl.read_joints(), lim.qd_max, lim.qdd_max, **line)
-        except UnreachableError:
-            rise = self.move_to(plan.descend.start, cfg.back_off_speed)
-        if not self.run("lift", rise, may_block=True):
-            self.stop()
+        self._slow_line(here, up, plan.descend.start)
         ctrl.open_gripper()
         self.wait("release", may_block=True)
         return True
