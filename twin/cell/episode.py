@@ -144,7 +144,6 @@ class SortingCell:
         self.bin_fill = BinFill()
         self._stop = threading.Event()
         self._next_look: Look | None = None  # a frame taken over the bins while the arm rose from a release
-        self._standing: list[PartView] = []  # parts of the last choice standing on end with no free grasp
         self._timer = PhaseTimer(self.arm.clock)
 
     def stop(self) -> None:
@@ -182,7 +181,7 @@ class SortingCell:
                 timer.enter("perception")
                 look, self._next_look = self._next_look or self._look(rec), None
                 self.controller.wait_until_clock(look.ready_at)  # the detections are ready from here on
-                chosen, left = self._choose(look, failed, set_aside)
+                chosen, left, standing = self._choose(look, failed, set_aside)
                 if chosen is None and not looked_again and not self.arm.at_observe():
                     # over a bin row the arm may still hide a corner of the table: look once more from
                     # the observe pose before ending
@@ -191,7 +190,7 @@ class SortingCell:
                     looked_again = True
                     continue
                 looked_again = False
-                if chosen is None and self._push_over_standing(look, failed, rec):
+                if chosen is None and self._push_over(standing, look, failed, rec):
                     continue
                 if chosen is None:
                     rec.left = left
@@ -284,15 +283,18 @@ class SortingCell:
         while the host computes, else 0 (that clock ran on by itself)."""
         return self.config.perception_time if self.controller.clock_stands_while_idle else 0.0
 
-    def _choose(self, look: Look, failed: SpotCounter, set_aside: SpotCounter) -> tuple[Choice | None, list[dict]]:
-        """The part to handle next, or None, and the reasons the parts not chosen cannot be handled now.
+    def _choose(
+        self, look: Look, failed: SpotCounter, set_aside: SpotCounter
+    ) -> tuple[Choice | None, list[dict], list[PartView]]:
+        """The part to handle next, or None; the reasons the parts not chosen cannot be handled now; and the
+        parts among them that stand on end with no free grasp (``topple_standing``: to push over).
 
         Confident parts go to their bins. Only when none of them can be picked are unsure ones set
         aside: picked and put down alone on a free spot of the table, where the next frame sees them
         without neighbours (the detector is surest about a part on its own).
         """
         cfg = self.config
-        self._standing = []
+        standing: list[PartView] = []
         found = choice.candidates(look.views, failed, set_aside, cfg)
         left = list(found.left)
         q = self.controller.read_joints()
@@ -302,10 +304,10 @@ class SortingCell:
                 grasp = self.planner.plan(v.height_map, v.detection.class_name, self.layout.table_height)
                 if grasp is None:
                     top = float(v.position[2]) - self.layout.table_height
-                    standing = cfg.topple_standing and choice.stands_up(v.detection.class_name, top)
-                    left.append(left_entry(v, "standing on end, no free grasp" if standing else "no free grasp"))
-                    if standing:
-                        self._standing.append(v)
+                    stands = cfg.topple_standing and choice.stands_up(v.detection.class_name, top)
+                    left.append(left_entry(v, "standing on end, no free grasp" if stands else "no free grasp"))
+                    if stands:
+                        standing.append(v)
                     continue
                 spot = None
                 if setting_aside:
@@ -329,18 +331,18 @@ class SortingCell:
                 except UnreachableError as exc:
                     left.append(left_entry(v, f"unreachable: {exc}"))
                     continue
-                return Choice(v, grasp, plan, spot), left
-        return None, left
+                return Choice(v, grasp, plan, spot), left, standing
+        return None, left, standing
 
-    def _push_over_standing(self, look: Look, failed: SpotCounter, rec: EpisodeRecord) -> bool:
-        """Push over the first part of the last :meth:`_choose` that stands on end with no free grasp and
-        has a free direction to fall in (``topple_standing``); whether one was pushed. The push counts as a
+    def _push_over(self, standing: list[PartView], look: Look, failed: SpotCounter, rec: EpisodeRecord) -> bool:
+        """Push over the first of the ``standing`` parts of ``look`` (on end, no free grasp: :meth:`_choose`)
+        that has a free direction to fall in; whether one was pushed. The push counts as a
         failed attempt at the part's spot, so one that stays standing is left after
         ``max_attempts_per_part``."""
-        if not self._standing:
+        if not standing:
             return False
         occupied = self.perception.occupied_xy(look.frame)
-        for v in self._standing:
+        for v in standing:
             length = max(part_info(v.detection.class_name).size)
             d = placing.push_direction(v.position, length, occupied, self.layout, self.config)
             if d is None:

@@ -426,7 +426,7 @@ class SerialController(Controller):
         while True:
             streaming = self._streaming()
             now = time.monotonic()
-            if self.protocol.reports_status and (not streaming or now >= next_stream_poll):
+            if reports and (not streaming or now >= next_stream_poll):
                 next_stream_poll = now + STREAM_POLL_PERIOD
                 status = self._status()
                 if cabinet_deadline is None:
