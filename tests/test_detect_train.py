@@ -259,8 +259,11 @@ def test_int8_onnx_keeps_the_shipped_detectors_detections(tmp_path: Path) -> Non
     generate_dataset(data, DatasetConfig(num=8, seed=11), workers=1, progress=False)
     spec = load_data_yaml(data / "data.yaml")
     images = [p for split in spec.splits for p in spec.images(split)]
-    fp32 = OnnxDetector(export_onnx(SHIPPED_WEIGHTS, tmp_path / "s.onnx", imgsz=320), imgsz=320)
-    int8 = OnnxDetector(quantize_onnx(tmp_path / "s.onnx", tmp_path / "s8.onnx", images[:4], imgsz=320), imgsz=320)
+    # at the shipped model's own size: trained at the parts' native scale, at 320 it sees them at half their
+    # size, where int8 moves boxes of the 2026-12-24 weights by up to 20 px (at 640 by less than 8)
+    size = read_checkpoint(SHIPPED_WEIGHTS)["model_config"]["imgsz"]
+    fp32 = OnnxDetector(export_onnx(SHIPPED_WEIGHTS, tmp_path / "s.onnx", imgsz=size), imgsz=size)
+    int8 = OnnxDetector(quantize_onnx(tmp_path / "s.onnx", tmp_path / "s8.onnx", images[:4], imgsz=size), imgsz=size)
     found = 0
     for p in images:
         a, b = fp32.detect(p), int8.detect(p)
@@ -271,7 +274,7 @@ def test_int8_onnx_keeps_the_shipped_detectors_detections(tmp_path: Path) -> Non
             assert twins, f"{p.name}: int8 lost {d}"
             found += 1
     assert found >= len(images)
-    dataset = DetectionDataset(spec, "train", 320)
+    dataset = DetectionDataset(spec, "train", size)
     m32 = evaluate(fp32.raw_output, dataset, fp32.names).map50
     m8 = evaluate(int8.raw_output, dataset, int8.names).map50
     assert m32 > 0.5 and m8 > m32 - 0.05
