@@ -19,7 +19,8 @@ The summary adds the cell time per phase and the clean picks' median cycle time 
 perception time allowed on the simulated clock beside the measured wall time, and per class the sorted rate.
 
 Run: ``python benchmarks/bench_sort.py [--episodes 100] [--first-seed 10000] [--parts 6 12] [--piled] [--workers 2]
-[--executor local|ray] [--ray-address ADDR] [--weights FILE] [--cell-config FILE] [--json FILE] [--no-record]``
+[--executor local|ray] [--ray-address ADDR] [--weights FILE] [--runtime onnxruntime|torch] [--cell-config FILE]
+[--json FILE] [--no-record]``
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ def main() -> None:
     ap.add_argument("--executor", choices=("local", "ray"), default="local", help="where the episodes run")
     ap.add_argument("--ray-address", help="Ray cluster (auto, ray://HOST:PORT; default: a Ray started here)")
     ap.add_argument("--weights", type=Path, help="detector checkpoint (default: the shipped YOLOv5s-I)")
+    ap.add_argument(
+        "--runtime", choices=("onnxruntime", "torch"), default="onnxruntime", help="what the detector runs on"
+    )
     ap.add_argument("--cell-config", type=Path, help="cell settings file (twin run --cell-config)")
     ap.add_argument("--json", type=Path, help="write every episode's record and truth here")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
@@ -87,7 +91,7 @@ def main() -> None:
         seeds = range(args.first_seed, args.first_seed + args.episodes)
         jobs = [EpisodeJob(s, str(calibration), tuple(args.parts), args.piled, settings) for s in seeds]
         t0 = time.perf_counter()
-        campaign = run_campaign(jobs, ex, weights=args.weights, on_result=progress)
+        campaign = run_campaign(jobs, ex, weights=args.weights, runtime=args.runtime, on_result=progress)
         total_wall = time.perf_counter() - t0
     if campaign.interrupted:
         print(f"interrupted: {len(campaign.results)} episodes finished, nothing recorded", file=sys.stderr)
@@ -104,6 +108,7 @@ def main() -> None:
         "parts_per_table": [lo, hi],
         "piled": args.piled,
         "weights": weights or "shipped",
+        "runtime": args.runtime,
         "cell_config": str(args.cell_config) if args.cell_config else "defaults",
         "seeds": [args.first_seed, args.first_seed + args.episodes - 1],
         "workers": args.workers,
@@ -131,7 +136,7 @@ def main() -> None:
     line = (
         f"{args.episodes} episodes (seeds {args.first_seed}..{args.first_seed + args.episodes - 1}, {lo}-{hi} parts"
         f"{' piled' if args.piled else ''}, "
-        f"weights {weights or 'shipped'}, cell settings {result['cell_config']}, "
+        f"weights {weights or 'shipped'} on {args.runtime}, cell settings {result['cell_config']}, "
         f"{t['parts']} parts): {t['correct_bin']} in the right bin = sorted {t['sorted_rate'] * 100:.1f} %, "
         f"correct-bin rate {t['correct_bin_rate'] * 100:.2f} % ({t['mis_sorted']} mis-sorted, {t['left_on_table']} "
         f"left, {t['lost_on_floor']} on the floor); pick success {summary['pick_success_rate'] * 100:.1f} % of "

@@ -202,3 +202,27 @@ def test_ultralytics_predict_agrees_with_twin(exports: dict[str, Path], tmp_path
     ours = _detections(twin.detect(exports["image"]))
     assert len(ours) > 5
     _assert_same(theirs, ours, 1e-5, 1e-3)
+
+
+def test_the_onnx_runtime_of_a_checkpoint_is_exported_once_and_detects_as_torch_does(
+    exports: dict[str, Path], tmp_path: Path, monkeypatch
+) -> None:
+    from twin.detect.export import cached_onnx
+    from twin.detect.infer import load_detector
+
+    monkeypatch.setenv("TWIN_CACHE_DIR", str(tmp_path / "cache"))
+    checkpoint = exports["yolov5"].parent / "tiny.pt"
+    path = cached_onnx(checkpoint)
+    assert path.parent == tmp_path / "cache" / "onnx" and path.name.startswith("tiny-")
+    stamp = path.stat().st_mtime_ns
+    assert cached_onnx(checkpoint) == path and path.stat().st_mtime_ns == stamp  # read, not exported again
+    # another checkpoint's bytes, another export
+    other = tmp_path / "tiny.pt"
+    other.write_bytes(checkpoint.read_bytes() + b"\0")
+    assert cached_onnx(other) != path
+    image = cv2.cvtColor(cv2.imread(str(exports["image"])), cv2.COLOR_BGR2RGB)
+    on_ort = load_detector(checkpoint, runtime="onnxruntime", threads=1)
+    assert isinstance(on_ort, OnnxDetector)
+    _assert_same(_detections(on_ort.detect(image)), _detections(load_detector(checkpoint).detect(image)), 1e-4, 1e-2)
+    with pytest.raises(ConfigError, match="unknown detector runtime 'tensorrt'; choose one of: onnxruntime, torch"):
+        load_detector(checkpoint, runtime="tensorrt")

@@ -17,8 +17,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from twin.cell.config import CellConfig
+from twin.cell.config import CELL_RUNTIME, CellConfig
 from twin.cell.simulated import SimEpisode
+from twin.detect.config import RUNTIMES
+from twin.errors import ConfigError
 from twin.executor import Executor, TaskDone, TaskFailure, worker_env
 
 
@@ -73,13 +75,13 @@ class Campaign:
 _worker: dict = {}
 
 
-def _init_worker(weights: str | None, threads: int) -> None:
+def _init_worker(weights: str | None, threads: int, runtime: str = CELL_RUNTIME) -> None:
     import torch
 
     from twin.detect.infer import load_detector
 
     torch.set_num_threads(threads)  # the workers share the cores: one thread each
-    _worker["detector"] = load_detector(Path(weights) if weights else None)
+    _worker["detector"] = load_detector(Path(weights) if weights else None, runtime=runtime, threads=threads)
 
 
 def run_job(job: EpisodeJob) -> EpisodeResult:
@@ -108,6 +110,7 @@ def run_campaign(
     executor: Executor,
     *,
     weights: Path | None = None,
+    runtime: str = CELL_RUNTIME,
     on_result: Callable[[TaskDone | TaskFailure], None] | None = None,
 ) -> Campaign:
     """Run ``jobs`` on ``executor``; ``on_result`` sees each outcome as it arrives (progress lines).
@@ -115,7 +118,17 @@ def run_campaign(
     Args:
         weights: Detector checkpoint every worker loads (default: the shipped YOLOv5s-I); on Ray a path
             every node sees.
+        runtime: What the workers run it on (twin.detect.infer.RUNTIMES); for ONNX Runtime it is exported
+            here first, once (twin.detect.export.cached_onnx), not by every worker at the same time.
     """
+    from twin.detect.infer import weights_path
+
+    if runtime not in RUNTIMES:
+        raise ConfigError(f"unknown detector runtime {runtime!r}; choose one of: {', '.join(RUNTIMES)}")
+    if runtime == "onnxruntime":
+        from twin.detect.export import cached_onnx
+
+        cached_onnx(weights_path(weights))
     results: list[EpisodeResult] = []
     crashed: list[TaskFailure] = []
     interrupted = False
@@ -123,7 +136,7 @@ def run_campaign(
         run_job,
         jobs,
         setup=_init_worker,
-        setup_args=(str(weights) if weights else None, 1),
+        setup_args=(str(weights) if weights else None, 1, runtime),
         env=worker_env(),
         key=lambda job: job.seed,
     )

@@ -27,6 +27,11 @@ from twin.scene.catalog import part_classes
 #: Flange couplings 1 of 420 and six-port valves 1 of 439 at >= 0.6; elbows and screwdrivers none at >= 0.6.
 CLASS_PICK_CONFIDENCE = {"tee_valve": 0.7, "valve": 0.7}
 
+#: What the cell runs its detector on unless told otherwise (twin.detect.config.RUNTIMES): ONNX Runtime,
+#: as a cell deployed on a CPU would (the same detections as torch, faster: 0.20 s against 0.23 s a 640x480
+#: frame on one core of an AMD EPYC, 0.12 s against 0.31 s on two).
+CELL_RUNTIME = "onnxruntime"
+
 
 @dataclass(frozen=True)
 class CellConfig:

@@ -230,7 +230,7 @@ def cmd_demo(args: argparse.Namespace) -> dict:
             f"residual {record.score * 1000:.2f} mm -> {calibration}",
             file=sys.stderr,
         )
-        detector = load_detector(args.weights)  # default: the shipped YOLOv5s-I
+        detector = load_detector(args.weights, runtime=args.runtime)  # default: the shipped YOLOv5s-I
         summary = _sim_episode(args, detector, output.path(calibration), "sim", "twin demo", output)
     summary["calibration"] = {"file": str(calibration), "method": record.method, "residual_mm": record.score * 1000}
     return summary
@@ -249,7 +249,7 @@ def cmd_run(args: argparse.Namespace) -> dict:
     if args.episodes > 1:
         return _campaign(args)
     with _output(args, RUN_FILES) as output:
-        detector = load_detector(args.weights)  # default: the shipped YOLOv5s-I
+        detector = load_detector(args.weights, runtime=args.runtime)  # default: the shipped YOLOv5s-I
         if args.camera == "sim":
             return _sim_episode(args, detector, args.calibration, args.backend, "twin run", output)
         return _real_episode(args, detector, layout, output)
@@ -293,7 +293,7 @@ def _campaign(args: argparse.Namespace) -> dict:
                 bar.write(f"twin: seed {outcome.key} crashed twice: {outcome.error}", file=sys.stderr)
 
         try:
-            campaign = run_campaign(jobs, executor, weights=args.weights, on_result=progress)
+            campaign = run_campaign(jobs, executor, weights=args.weights, runtime=args.runtime, on_result=progress)
         finally:
             bar.close()
         summary = {
@@ -376,7 +376,8 @@ def _real_episode(args, detector, layout, output: _Output) -> dict:
 
 
 def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
-    from twin.cell.config import CellConfig
+    from twin.cell.config import CELL_RUNTIME, CellConfig
+    from twin.detect.config import RUNTIMES
 
     p.add_argument("--seed", type=random_seed, default=0, help="seed of the random table (simulated cell; 0..2**32-1)")
     p.add_argument(
@@ -389,6 +390,13 @@ def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
     )
     add_progress_flag(p)  # one line per pick attempt
     p.add_argument("--weights", type=Path, help="detector checkpoint (default: the shipped YOLOv5s-I)")
+    p.add_argument(
+        "--runtime",
+        choices=RUNTIMES,
+        default=CELL_RUNTIME,
+        help=f"what the detector runs on (default {CELL_RUNTIME}: the checkpoint exported to ONNX once, to "
+        "$TWIN_CACHE_DIR or ~/.cache/twin)",
+    )
     defaults = CellConfig()  # the help quotes the code's own defaults
     higher = ", ".join(f"{c.replace('_', ' ')} {v:g}" for c, v in sorted(defaults.class_confidence.items()))
     p.add_argument(

@@ -88,3 +88,6 @@ OPTIMIZERS: tuple[str, ...] = ("adam", "sgd")
 #: (cx, cy, w, h [px], objectness x class probability), the YOLOv8-style head the ultralytics package decodes
 #: (`twin export`'s default).
 LAYOUTS = ("yolov5", "ultralytics")
+#: What a checkpoint can run on (twin.detect.infer.load_detector): ONNX Runtime's CPU provider (on its
+#: export, made once to a cache) or torch.
+RUNTIMES = ("onnxruntime", "torch")

@@ -198,6 +198,39 @@ def export_onnx(
     return out
 
 
+def onnx_cache_dir() -> Path:
+    """Where :func:`cached_onnx` keeps its exports: ``$TWIN_CACHE_DIR``, else ``$XDG_CACHE_HOME/twin``, else
+    ``~/.cache/twin``."""
+    if os.environ.get("TWIN_CACHE_DIR"):
+        return Path(os.environ["TWIN_CACHE_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "twin"
+
+
+def cached_onnx(checkpoint: str | Path) -> Path:
+    """``checkpoint`` exported to ONNX (:func:`export_onnx`, its own image size, the default layout) in
+    :func:`onnx_cache_dir`: exported on first use, then read from there. The file is named by the
+    checkpoint's bytes (SHA-256), so a retrained checkpoint gets its own export; processes that export the
+    same one at once each write whole files under that name (the last rename wins, the bytes are equal)."""
+    import hashlib
+
+    checkpoint = Path(checkpoint)
+    try:
+        digest = hashlib.sha256(checkpoint.read_bytes()).hexdigest()[:16]
+    except OSError as exc:
+        raise CheckpointError(f"cannot read the detector checkpoint {checkpoint}: {exc}") from None
+    folder = onnx_cache_dir() / "onnx"
+    path = folder / f"{checkpoint.stem}-{digest}.onnx"
+    if not path.is_file():
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise CheckpointError(
+                f"cannot create the ONNX cache folder {folder} ({exc}); set TWIN_CACHE_DIR to a writable folder"
+            ) from None
+        export_onnx(checkpoint, path)
+    return path
+
+
 def quantize_onnx(
     src: str | Path, out: str | Path, calibration_images: Sequence[str | Path | np.ndarray], imgsz: int | None = None
 ) -> Path:

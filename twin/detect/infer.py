@@ -17,6 +17,7 @@ from twin.detect import SHIPPED_WEIGHTS
 from twin.detect.augment import letterbox
 from twin.detect.boxes import non_max_suppression
 from twin.detect.checkpoint import load_model
+from twin.detect.config import RUNTIMES
 from twin.detect.data import read_image
 from twin.detect.device import resolve_device
 from twin.detect.model import YOLOv5
@@ -222,21 +223,33 @@ def load_detector(
     weights: str | Path | None = None,
     *,
     onnx: str | Path | None = None,
+    runtime: str = "torch",
+    threads: int | None = None,
     imgsz: int | None = None,
     device: str = "cpu",
     **kwargs,
 ) -> BaseDetector:
     """The detector to run: the ONNX model ``onnx`` on ONNX Runtime's CPU provider when given, else the
-    checkpoint ``weights`` (default: the shipped YOLOv5s-I, see :func:`weights_path`) on ``device``.
+    checkpoint ``weights`` (default: the shipped YOLOv5s-I, see :func:`weights_path`) on ``runtime``: torch
+    on ``device``, or ONNX Runtime on its export (:func:`twin.detect.export.cached_onnx`; the same
+    detections, faster on a CPU).
 
     Args:
+        runtime: One of :data:`RUNTIMES`.
+        threads: ONNX Runtime's intra-op threads (None: its default; torch's are the process's own).
         imgsz: Letterbox side [px] (default: the model's own).
         **kwargs: conf_threshold, iou_threshold, max_det, rect (see :class:`BaseDetector`).
     """
+    if runtime not in RUNTIMES:
+        raise ConfigError(f"unknown detector runtime {runtime!r}; choose one of: {', '.join(RUNTIMES)}")
+    if onnx is None and runtime == "onnxruntime":
+        from twin.detect.export import cached_onnx
+
+        onnx = cached_onnx(weights_path(weights))
     if onnx is not None:
         from twin.detect.export import OnnxDetector
 
-        return OnnxDetector(onnx, imgsz=imgsz, **kwargs)
+        return OnnxDetector(onnx, imgsz=imgsz, threads=threads, **kwargs)
     return Detector.from_checkpoint(weights_path(weights), imgsz=imgsz, device=device, **kwargs)
 
 
