@@ -89,9 +89,11 @@ def test_a_caught_part_is_put_down_on_the_table_and_then_the_gripper_is_clear(ce
     P = np.eye(4)
     P[:3, :3] = T[:3, :3]
     P[:3, 3] = T[:3, 3]
-    sim.set_part_pose(valve, P)
-    mujoco.mj_forward(sim.model, sim.data)
     ctrl.close_gripper(5.0)  # wedged between the fingers (a part that stays there when they open)
+    for _ in range(60):  # held there while the fingers close on it at the gripper's speed
+        sim.set_part_pose(valve, P)
+        mujoco.mj_forward(sim.model, sim.data)
+        ctrl.advance(0.01)
     ctrl.advance(0.3)
     assert ctrl.read_gripper() > 0.01
     rec = EpisodeRecord()

@@ -19,6 +19,7 @@ from twin.control.trajectory import plan_cartesian_line, plan_joint_move
 from twin.errors import MotionError, SafetyLimitError
 from twin.sim.cell import SimCell
 from twin.sim.robot_spec import READY_QPOS
+from twin.sim.servo import GRIPPER_SPEED
 
 LIMITS = MotionLimits()
 
@@ -45,7 +46,7 @@ def test_the_check_frame_is_taken_as_the_arm_leaves_the_cameras_view(carry) -> N
     k = int(np.searchsorted(carry.times, t))
     assert all(clear[k:]) and not clear[k - 1]  # the first sample from which the view stays clear
     # it is used while the arm moves only when the detections are ready before the carry ends
-    assert check_time(layout, carry, perception_time=0.25) == t
+    assert check_time(layout, carry, perception_time=0.5 * (carry.duration - t)) == t
     assert check_time(layout, carry, perception_time=carry.duration - t + 0.01) is None
     # a motion that ends over the table never gives a clear view
     back = plan_joint_move(carry.end, carry.start, LIMITS.qd_max, LIMITS.qdd_max)
@@ -114,7 +115,7 @@ class SwingingArm:
         self.sent = SentMotion(trajectory, speed)
         return self.sent
 
-    def wait_until_reached(self, timeout, *, tolerance=1e-3):
+    def wait_until_reached(self, timeout, *, tolerance=1e-3, settled=True):
         self.t += timeout
         return False
 
@@ -153,7 +154,7 @@ class BusySender(SwingingArm):
         self.started = self.t
         return super().move_joints(trajectory, speed=speed)
 
-    def wait_until_reached(self, timeout, *, tolerance=1e-3):
+    def wait_until_reached(self, timeout, *, tolerance=1e-3, settled=True):
         self.t += timeout
         return self.t >= self.started + self.sent.duration
 
@@ -166,3 +167,36 @@ def test_a_motion_is_timed_from_when_it_was_sent_on_a_clock_that_runs_while_the_
     running = arm.start("descend", move)
     assert running.started == ctrl.started  # trajectory time 0: once sent, not before the checks
     assert arm.finish(running, may_block=True)  # so the descent had its whole time, and is not blocked
+
+
+def test_a_wait_that_need_not_settle_ends_once_the_arm_is_within_tolerance(carry) -> None:
+    with SimController(sim=SimCell.build([])) as ctrl:
+        ctrl.move_joints(plan_joint_move(ctrl.read_joints(), carry.start, LIMITS.qd_max, LIMITS.qdd_max))
+        assert ctrl.wait_until_reached(10.0, tolerance=2e-3)
+        ctrl.move_joints(carry)
+        t0 = ctrl.status().time
+        assert ctrl.wait_until_reached(carry.duration + 2.0, tolerance=2e-2, settled=False)
+        t_within = ctrl.status().time
+        assert t_within >= t0 + carry.duration - 0.01  # the trajectory has ended
+        assert np.abs(ctrl.read_joints() - carry.end).max() < 2e-2
+        # the servos were still taking up the last of it: coming to rest takes longer
+        assert ctrl.wait_until_reached(2.0, tolerance=2e-2)
+        assert ctrl.status().time > t_within + 0.05
+
+
+def test_the_fingers_let_go_as_soon_as_they_are_open_wide_enough() -> None:
+    config = CellConfig()
+    with SimController(sim=SimCell.build([])) as ctrl:
+        arm = CellArm(ctrl, cell_ik(), sim_layout(), config, [], READY_QPOS)
+        ctrl.close_gripper(20.0)
+        # closing on nothing: the fingers stop when shut, at the gripper's speed, and the wait ends then
+        t0 = ctrl.status().time
+        assert arm.wait_fingers("close", 1.0) and ctrl.read_gripper() < 1e-3
+        travel = ctrl.limits.gripper_max_opening / GRIPPER_SPEED
+        assert t0 + 0.9 * travel < ctrl.status().time < t0 + travel + 0.1
+        ctrl.open_gripper()
+        assert arm.wait_fingers("release", 1.0, opening=0.05) and ctrl.read_gripper() >= 0.05
+        # wider than the fingers go: not open after a gripper action's time
+        t0 = ctrl.status().time
+        assert not arm.wait_fingers("release", 0.5, opening=ctrl.limits.gripper_max_opening + 0.01)
+        assert ctrl.status().time == pytest.approx(t0 + 0.5, abs=0.02)

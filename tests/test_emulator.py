@@ -157,15 +157,15 @@ def test_cabinet_clock_unwraps_the_uptime_and_runs_on_across_sessions():
 
 def test_stop_brakes_within_the_acceleration_limits(cabinet):
     q0 = cabinet.sim.arm_qpos
-    cabinet.handle(MoveJoints(tuple(q0 + np.array([2.0, 0, 0, 0, 0, 0])), 3.0))
+    cabinet.handle(MoveJoints(tuple(q0 + np.array([3.0, 0, 0, 0, 0, 0])), 3.0))
     run(cabinet, 0.6)
     v = cabinet.qd_sp[0]
     assert v > 1.0
     cabinet.handle(Stop())
-    run(cabinet, v / cabinet.config.qdd_max[0] + 0.3)
+    run(cabinet, v / cabinet.config.qdd_max[0] + 0.5)  # braking, then the servos settle (0.37 s measured)
     assert cabinet.status().state == CabinetState.IDLE
     travelled = cabinet.sim.arm_qpos[0] - q0[0]
-    assert 0.5 < travelled < 1.9  # stopped short of the 2 rad target
+    assert 0.5 < travelled < 2.9  # stopped short of the 3 rad target
 
 
 def test_move_longer_than_the_cabinet_plans_is_refused_before_sampling(cabinet):

@@ -38,7 +38,7 @@ class RecordingController(Controller):
     def _is_moving(self) -> bool:
         return False
 
-    def _wait_until_reached(self, timeout: float, tolerance: float) -> bool:
+    def _wait_until_reached(self, timeout: float, tolerance: float, settled: bool) -> bool:
         return True
 
     def _stop(self) -> None: ...

@@ -16,9 +16,11 @@ from twin.control.controller import BACKENDS, backend_class, make_controller
 from twin.control.emulator import CabinetConfig, CabinetEmulator, Fault, FaultKind, VirtualCabinet
 from twin.control.protocol.messages import Gripper as GripperRequest
 from twin.control.protocol.messages import StreamWaypoints
+from twin.control.safety import UR5E_QD_MAX, UR5E_QDD_MAX
 from twin.control.serial_backend import SerialController
 from twin.control.session_log import SessionLog, load_session, replay_into
 from twin.control.sim_backend import SimController
+from twin.control.trajectory import plan_joint_move
 from twin.errors import CabinetFaultError, ConfigError, ProtocolError, SafetyLimitError, SerialLinkError
 from twin.sim.camera import SimCamera
 from twin.sim.cell import SimCell
@@ -376,7 +378,7 @@ def test_session_is_recorded_and_replays_into_the_twin(tmp_path):
     log = SessionLog(meta={"protocol": "twin", "port": "emulator"})
     with emulator(time_scale=TIME_SCALE) as emu:
         with host(emu.url, session_log=log) as ctrl:
-            ctrl.move_joints(READY)
+            ctrl.move_joints(READY, speed=0.5)  # long enough to go out in many batches
             assert ctrl.wait_until_reached(20.0)
             ctrl.close_gripper(15.0)
             assert ctrl.wait_until_reached(20.0)
@@ -397,7 +399,7 @@ def test_session_is_recorded_and_replays_into_the_twin(tmp_path):
     np.testing.assert_allclose(session.frames[0].intrinsics.K, frame.intrinsics.K)
 
     twin_cabinet = VirtualCabinet(SimCell.build([]))
-    assert replay_into(session, twin_cabinet, settle=1.0) == len(requests)
+    assert replay_into(session, twin_cabinet, settle=1.0, time_scale=TIME_SCALE) == len(requests)
     np.testing.assert_allclose(twin_cabinet.sim.arm_qpos, final["q"], atol=2e-3)
     assert abs(twin_cabinet.gripper_width() - final["gripper_width"]) < 1e-3
 
@@ -411,8 +413,8 @@ def test_unreadable_session_file_is_a_clear_error(tmp_path):
 
 def test_stop_mid_motion_brakes_short_of_the_target():
     with emulator(time_scale=TIME_SCALE) as emu, host(emu.url) as ctrl:
-        ctrl.move_joints(READY)
-        time.sleep(0.15)  # 0.45 s of cabinet time into the 1.25 s move
+        ctrl.move_joints(READY, speed=0.5)
+        time.sleep(0.15)  # 0.45 s of cabinet time into the 1.9 s move
         ctrl.stop()
         # after a stop there is no target: "reached" means at rest (0.1 rad: the largest tolerance allowed)
         assert ctrl.wait_until_reached(20.0, tolerance=0.1)
@@ -464,7 +466,7 @@ def _record_queue_levels(emu) -> list[int]:
 
 @pytest.mark.parametrize("transport", ["socket", "pty"])
 def test_long_move_streams_within_the_window(transport):
-    """A 30 s trajectory (3800 waypoints, 7x the cabinet's 512-slot queue) streams through without a NAK:
+    """A 31 s trajectory (3900 waypoints, 7x the cabinet's 512-slot queue) streams through without a NAK:
     the pump sends a batch only while the cabinet's predicted queue leaves room under the high water.
     The cabinet runs 10x faster than real time, so the 30 s take about 3 s of wall time."""
     from twin.control.waypoint_stream import STREAM_HIGH_WATER, STREAM_PREDICTION_LEAD
@@ -473,8 +475,8 @@ def test_long_move_streams_within_the_window(transport):
         levels = _record_queue_levels(emu)
         with host(emu.url) as ctrl:
             q0 = ctrl.read_joints()
-            # shoulder pan and wrist 3 at 4 % of the speed limits: the audit's `--speed 0.3` move, 7x longer
-            sent = ctrl.move_joints(q0 + np.array([-0.5, 0.0, 0.0, 0.0, 0.0, 2.8]), speed=0.042)
+            # shoulder pan and wrist 3 at 3.8 % of the speed limits: the audit's `--speed 0.3` move, 7x longer
+            sent = ctrl.move_joints(q0 + np.array([-0.5, 0.0, 0.0, 0.0, 0.0, 2.8]), speed=0.038)
             assert 30.0 <= sent.duration <= 32.0 and len(sent.trajectory.times) > 3 * 512
             assert ctrl.wait_until_reached(90.0)
             np.testing.assert_allclose(ctrl.read_joints(), sent.target, atol=1e-3)
@@ -726,8 +728,9 @@ def test_seized_joint_with_little_travel_is_flagged_as_a_slow_move():
     cabinet's 0.1 rad following-error trip, and it creeps to the target. The move is still reported
     reached, but flagged: the cabinet saw it short of the target beyond 2 x planned + 0.5 s."""
     step = np.array([0.6, 0.0, 0.07, 0.0, 0.0, 0.0])
-    # the fault counts motion time: the first move (0.78 s) runs healthy, the second seizes about 0.5 s in
-    fault = Fault(FaultKind.STUCK_JOINT, joint=2, after=1.27)
+    # the fault counts motion time: the first move runs healthy, the second seizes 60 % of the way in
+    planned = plan_joint_move(np.zeros(6), step, UR5E_QD_MAX, UR5E_QDD_MAX).duration
+    fault = Fault(FaultKind.STUCK_JOINT, joint=2, after=1.6 * planned)
     with emulator(faults=[fault]) as emu, host(emu.url) as ctrl:
         q0 = ctrl.read_joints()
         healthy = ctrl.move_joints(q0 + step)

@@ -82,7 +82,7 @@ def test_without_feedforward_the_servo_lag_is_centimetres() -> None:
 def test_stop_halts_within_the_braking_time_bound() -> None:
     with SimController(record=True) as c:
         q0 = c.read_joints()
-        c.move_joints(q0 + np.array([-1.5, 0.0, 0.0, 0.0, 0.0, 1.5]))
+        c.move_joints(q0 + np.array([-2.5, 0.0, 0.0, 0.0, 0.0, 2.5]))
         c.advance(0.5)  # mid-acceleration, well under way
         speed_at_stop = np.abs(c.sim.data.qvel[c.sim.arm_dof_adr]).max()
         assert speed_at_stop > 1.0
@@ -96,7 +96,7 @@ def test_stop_halts_within_the_braking_time_bound() -> None:
         # it stopped along the path, short of the goal, within the braking distance
         travelled = np.abs(c.read_joints() - q_at_stop).max()
         assert travelled < speed_at_stop**2 / (2 * c.limits.qdd_max.min()) + 0.05
-        assert np.abs(c.read_joints() - q0).max() < 1.4
+        assert np.abs(c.read_joints() - q0).max() < 2.4
         assert np.abs(c.sim.data.qvel[c.sim.arm_dof_adr]).max() < 2e-3
         c.stop()  # stopping at rest is harmless
 
@@ -104,7 +104,7 @@ def test_stop_halts_within_the_braking_time_bound() -> None:
 def test_backend_and_cabinet_share_one_servo_model() -> None:
     """twin.sim.servo.ArmServos: feed-forward, rest test and finger opening for the backend and the cabinet."""
     from twin.control.cabinet import VirtualCabinet
-    from twin.sim.servo import GRIPPER_MIN_TRAVEL_TIME, ArmServos
+    from twin.sim.servo import GRIPPER_SPEED, ArmServos
 
     sim = SimCell.build([])
     servos = ArmServos(sim)
@@ -119,8 +119,21 @@ def test_backend_and_cabinet_share_one_servo_model() -> None:
     servos.command_gripper(0.03, 20.0)
     assert m.actuator_forcerange[servos.grip_id, 1] == 20.0 and servos.grip_force == 20.0
     assert not servos.at_rest()  # a fresh gripper command counts as moving
-    sim.step(round(GRIPPER_MIN_TRAVEL_TIME / m.opt.timestep) + 400)
+    # the setpoint moves at the gripper's speed: 60 mm of closing take 0.4 s, not one step
+    dt = m.opt.timestep
+    for _ in range(round(0.2 / dt)):
+        servos.advance_gripper(dt)
+        sim.step(1)
+    assert servos.gripper_opening() == pytest.approx(servos.max_opening - 0.2 * GRIPPER_SPEED, abs=3e-3)
+    for _ in range(round(0.4 / dt)):
+        servos.advance_gripper(dt)
+        sim.step(1)
     assert servos.gripper_opening() == pytest.approx(0.03, abs=1e-3)
+    # fingers held apart while the setpoint closed on past them (as on a part): opening starts from the
+    # fingers, not from the setpoint
+    d.ctrl[servos.grip_id] = servos.max_opening
+    servos.command_gripper(servos.max_opening)
+    assert d.ctrl[servos.grip_id] == pytest.approx(servos.max_opening - servos.gripper_opening(), abs=1e-9)
     with SimController(sim=sim) as c:
         assert c.read_gripper() == servos.gripper_opening()
     assert isinstance(VirtualCabinet(sim).servos, ArmServos)

@@ -64,12 +64,13 @@ def test_joint_move_is_as_fast_as_the_bottleneck_joint_allows() -> None:
     q0 = np.zeros(6)
     q1 = np.array([2.0, 0.5, -0.3, 0.0, 1.0, 0.2])
     traj = plan_joint_move(q0, q1, LIMITS.qd_max, LIMITS.qdd_max)
-    # joint 0 alone: the jerk-limited profile over 2 rad at pi rad/s, 4 rad/s^2 and 100 rad/s^3
-    t_alone, *_ = ruckig_profile([0.0], [2.0], np.pi, 4.0, 4.0 * JERK_PER_ACCEL)
+    # joint 0 alone: the jerk-limited profile over 2 rad at its speed, acceleration and jerk limits
+    v0, a0 = LIMITS.qd_max[0], LIMITS.qdd_max[0]
+    t_alone, *_ = ruckig_profile([0.0], [2.0], v0, a0, a0 * JERK_PER_ACCEL)
     alone = t_alone[-1]
     assert alone - 0.008 < traj.duration <= alone + 1e-12
     # the jerk ramps cost little over the acceleration-limited trapezoid (which is a lower bound)
-    trapezoid = Trapezoid.plan(2.0, np.pi, 4.0).duration
+    trapezoid = Trapezoid.plan(2.0, v0, a0).duration
     assert trapezoid < traj.duration < trapezoid + 2 / JERK_PER_ACCEL
     assert np.allclose(np.diff(traj.times), 0.008, rtol=0, atol=1e-12)
     # at the peak one joint is at its speed limit or at its acceleration limit for the whole ramp

@@ -418,7 +418,8 @@ class SortingCell:
         ctrl.open_gripper(pick.grasp.opening)
         # approach and descent as one motion: no stop above the part
         timer.enter("approach")
-        if not self.arm.run("descend", plan.approach.then(plan.descend), may_block=True):
+        # the fingers close as soon as the arm is within arrive_tolerance, while it settles
+        if not self.arm.run("descend", plan.approach.then(plan.descend), may_block=True, settled=False):
             # the arm or fingers met something the frame did not show: stop, back off, count a failed attempt
             pick.outcome, pick.stage = MISSED, "descend (blocked)"
             timer.enter("recovery")
@@ -426,8 +427,9 @@ class SortingCell:
             return
         timer.enter("grasp")
         ctrl.close_gripper(cfg.grip_force)
-        # the fingers may keep creeping on a part that rolls between them: read the opening anyway
-        self.arm.wait("close", timeout=cfg.settle_time + cfg.close_margin, may_block=True)
+        # the fingers may keep creeping on a part that rolls between them: read the opening anyway; the arm
+        # takes up its last fraction of a millimetre meanwhile
+        self.arm.wait_fingers("close", cfg.settle_time + cfg.close_margin)
         pick.held_opening = ctrl.read_gripper()
         if pick.held_opening < cfg.min_held_opening:
             pick.outcome, pick.stage = MISSED, "close"
@@ -483,9 +485,10 @@ class SortingCell:
         place, why = self.arm.plan_over(q_start, T_options, clearances, speed, v_start, cfg.descent_entry_speed)
         check_at = None
         if place is not None and verify:
-            check_at = check_time(
-                self.layout, place.approach if lead_in is None else lead_in.then(place.approach), cfg.perception_time
-            )
+            # the detections may come in while the arm goes down into the bin: all they decide is where the
+            # part is released
+            moving = place.approach.then(place.descend)
+            check_at = check_time(self.layout, moving if lead_in is None else lead_in.then(moving), cfg.perception_time)
             if check_at is None:  # no time to check while moving: stop over the place for the frame
                 place, why = self.arm.plan_over(q_start, T_options, clearances, speed, v_start)
         if place is None:
@@ -509,10 +512,21 @@ class SortingCell:
             held, over_bin = self._check_held(attempt, pick)
             ctrl.wait_until_clock(over_bin.ready_at)
             if held != pick.cls:
-                self.arm.stop()  # not over the bin it was meant for: stop and go where the held part belongs
+                # not over the bin it was meant for: stop, back up out of the bin if it had started down,
+                # and go where the held part belongs
+                self.arm.stop()
+                if running.passed(ctrl.read_joints()) >= len(carry.times):
+                    self.arm.run("lift", self.arm.move_to(place.descend.start, speed))
                 self._reroute(attempt, pick, held, over_bin, place.T_above)
                 return
-        arrived = self.arm.finish(running, may_block=True, tolerance=cfg.arrive_tolerance)
+        # over a bin the part is let go as soon as the arm is within free_tolerance of the release pose, still
+        # settling: the fingers open while the servos take up the last millimetres
+        arrived = self.arm.finish(
+            running,
+            may_block=True,
+            tolerance=cfg.free_tolerance if verify else cfg.arrive_tolerance,
+            settled=not verify,
+        )
         descended = not stops_over and running.passed(ctrl.read_joints()) >= len(carry.times)
         timer.enter("place", at=running.started + carry.duration)
         if not arrived and not descended:
@@ -541,7 +555,10 @@ class SortingCell:
             self.arm.stop()  # something higher than expected under the part: release where the arm stopped
         pick.outcome = SET_ASIDE if pick.set_aside_to is not None else PLACED
         ctrl.open_gripper(pick.grasp.opening if pick.set_aside_to is not None else None)
-        self.arm.wait("release", may_block=True)
+        if verify:  # over a bin: up as soon as the fingers are as wide as they came down around the part
+            self.arm.wait_fingers("release", cfg.settle_time + cfg.open_margin, opening=pick.grasp.opening)
+        else:
+            self.arm.wait("release", may_block=True)
         retreat = place.lift if arrived else self.arm.move_to(place.descend.start, cfg.blocked_retreat_speed)
         if pick.set_aside_to is None and not self.layout.camera_clear(self.ik.forward(retreat.end)[:3, 3]):
             retreat = retreat.then(self.arm.observe_move(retreat.end))  # on to where the camera sees the table

@@ -44,6 +44,14 @@ class Running:
         return int(np.argmin(np.abs(self.sent.trajectory.positions - q).max(axis=1)))
 
 
+#: Finger speed [m/s] below which the fingers count as stopped (the simulated servo's rest speed).
+FINGER_REST_SPEED = 2e-3
+#: Travel [m] and time [s] after a gripper command from which still fingers count as stopped, not as yet to
+#: start (a cabinet may take a moment to pass the command on).
+FINGER_START = 1e-3
+FINGER_START_TIME = 0.05
+
+
 def cell_ik(shoulder_lift_range: tuple[float, float] | None = None) -> ArmIK:
     """The arm's IK as the cell uses it: the shoulder lift kept in ``shoulder_lift_range`` [rad]
     (default: :attr:`CellConfig.shoulder_lift_range`, the upper arm at or above the horizontal)."""
@@ -77,14 +85,21 @@ class CellArm:
         self.unsettled = False
 
     def run(
-        self, name: str, trajectory: JointTrajectory, *, may_block: bool = False, speed: float | None = None
+        self,
+        name: str,
+        trajectory: JointTrajectory,
+        *,
+        may_block: bool = False,
+        speed: float | None = None,
+        settled: bool = True,
     ) -> bool:
         """Execute ``trajectory`` and wait for it; False if it ``may_block`` and did not arrive.
 
         Moves through free space (approach, transfer, retreat, observe) count as arrived within
         ``free_tolerance``, so the next segment starts while the servos close the last millimetres; the
-        descents, where the fingers meet the part, wait for ``arrive_tolerance``."""
-        return self.finish(self.start(name, trajectory, speed=speed), may_block=may_block)
+        descents, where the fingers meet the part, wait for ``arrive_tolerance``. Unless not ``settled``,
+        the arm must also have come to rest (:meth:`finish`)."""
+        return self.finish(self.start(name, trajectory, speed=speed), may_block=may_block, settled=settled)
 
     def start(self, name: str, trajectory: JointTrajectory, *, speed: float | None = None) -> Running:
         """Send ``trajectory`` (the ``name`` motion) and return at once; :meth:`finish` waits for it."""
@@ -98,9 +113,12 @@ class CellArm:
         # the arm is still in it, a descent blocked that had not yet had its time)
         return Running(name, sent, self.clock())
 
-    def finish(self, running: Running, *, may_block: bool = False, tolerance: float | None = None) -> bool:
+    def finish(
+        self, running: Running, *, may_block: bool = False, tolerance: float | None = None, settled: bool = True
+    ) -> bool:
         """Wait for a motion from :meth:`start` to arrive (within ``tolerance`` [rad]; default as :meth:`run`
-        says); the waiting ends ``blocked_after`` (may block) or ``motion_timeout`` past its planned end.
+        says; come to rest unless not ``settled``); the waiting ends ``blocked_after`` (may block) or
+        ``motion_timeout`` past its planned end.
 
         A motion through free space whose trajectory has ended with the joints at its goal but that does
         not come to rest counts as arrived, and :attr:`unsettled` is set: something hanging from the
@@ -110,7 +128,7 @@ class CellArm:
         if tolerance is None:
             tolerance = cfg.arrive_tolerance if running.name == "descend" else cfg.free_tolerance
         timeout = max(end - self.clock(), cfg.check_period)
-        if self.wait(running.name, timeout=timeout, may_block=True, tolerance=tolerance):
+        if self.wait(running.name, timeout=timeout, may_block=True, tolerance=tolerance, settled=settled):
             return True
         if may_block:
             return False
@@ -124,18 +142,46 @@ class CellArm:
         raise MotionError(f"the arm did not finish the {running.name} motion in time; check the cabinet status")
 
     def wait(
-        self, name: str, timeout: float | None = None, *, may_block: bool = False, tolerance: float | None = None
+        self,
+        name: str,
+        timeout: float | None = None,
+        *,
+        may_block: bool = False,
+        tolerance: float | None = None,
+        settled: bool = True,
     ) -> bool:
         """Wait up to ``timeout`` [s] (default: a gripper action's, ``settle_time + open_margin``) for the
-        arm to arrive within ``tolerance`` [rad] (default ``arrive_tolerance``); False if it ``may_block``
-        and did not, MotionError if it may not."""
+        arm to arrive within ``tolerance`` [rad] (default ``arrive_tolerance``) and, if ``settled``, come to
+        rest (:meth:`Controller.wait_until_reached`); False if it ``may_block`` and did not, MotionError if
+        it may not."""
         ctrl, cfg = self.controller, self.config
         timeout = timeout if timeout is not None else cfg.settle_time + cfg.open_margin
         tolerance = tolerance if tolerance is not None else cfg.arrive_tolerance
-        if not ctrl.wait_until_reached(timeout, tolerance=tolerance):
+        if not ctrl.wait_until_reached(timeout, tolerance=tolerance, settled=settled):
             if may_block:
                 return False
             raise MotionError(f"the arm did not finish the {name} motion in time; check the cabinet status")
+        for o in self.observers:
+            o.on_motion(name, ctrl)
+        return True
+
+    def wait_fingers(self, name: str, timeout: float, *, opening: float | None = None) -> bool:
+        """Wait up to ``timeout`` [s] for the fingers alone, the arm settling meanwhile: until they are open at
+        least ``opening`` [m] or, without it, until they have stopped (on a part, or shut: slower than
+        FINGER_REST_SPEED between two readings ``check_period`` apart, once they have moved FINGER_START or
+        had FINGER_START_TIME to start); False if they did not."""
+        ctrl, cfg = self.controller, self.config
+        t0 = self.clock()
+        w0 = w = ctrl.read_gripper()
+        while opening is None or w < opening:
+            now = self.clock()
+            if now >= t0 + timeout:
+                return False
+            ctrl.wait_until_clock(now + cfg.check_period)
+            last, w = w, ctrl.read_gripper()
+            started = abs(w - w0) > FINGER_START or now + cfg.check_period - t0 >= FINGER_START_TIME
+            if opening is None and started and abs(w - last) < FINGER_REST_SPEED * cfg.check_period:
+                break
         for o in self.observers:
             o.on_motion(name, ctrl)
         return True
@@ -401,6 +447,7 @@ def clear_time(layout: CellLayout, trajectory: JointTrajectory) -> float | None:
 def check_time(layout: CellLayout, carry: JointTrajectory, perception_time: float) -> float | None:
     """When [s into ``carry``] to take the frame that checks which part is held: as the arm leaves the
     camera's view (:func:`clear_time`), if the detections are then ready (``perception_time`` [s] later)
-    before the carry ends; None if not (the arm has to stop over the place for them)."""
+    before ``carry`` (the carry and the descent into the bin: the release waits for them) ends; None if
+    not (the arm has to stop over the place for them)."""
     t = clear_time(layout, carry)
     return t if t is not None and t + perception_time <= carry.duration else None

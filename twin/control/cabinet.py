@@ -370,6 +370,7 @@ class VirtualCabinet:
                     if self.state == CabinetState.MOVING:
                         self.state = CabinetState.IDLE
             sim.data.ctrl[sim.arm_actuator_ids] = self._servo_command(qd_prev)
+            self.servos.advance_gripper(self.dt)
             sim.step()
             error = np.abs(sim.arm_qpos - self.q_sp)
             if error.max() > self.config.following_error and self.fault == ErrorCode.NONE:

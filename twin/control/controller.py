@@ -201,9 +201,10 @@ class Controller(ABC):
         """Whether a trajectory is still being executed (commanded motion not finished)."""
 
     @abstractmethod
-    def _wait_until_reached(self, timeout: float, tolerance: float) -> bool:
+    def _wait_until_reached(self, timeout: float, tolerance: float, settled: bool) -> bool:
         """Block until the trajectory has ended and the measured joints are within ``tolerance`` [rad]
-        of its last sample (and the gripper has stopped), or ``timeout`` [s] of the backend's clock passed.
+        of its last sample (and, if ``settled``, the arm and the gripper have come to rest), or ``timeout``
+        [s] of the backend's clock passed.
 
         Returns:
             True when reached, False on timeout.
@@ -365,12 +366,15 @@ class Controller(ABC):
         self._execute(traj)
         return SentMotion(traj, speed, tuple(clamped))
 
-    def wait_until_reached(self, timeout: float = 10.0, *, tolerance: float = 1e-3) -> bool:
+    def wait_until_reached(self, timeout: float = 10.0, *, tolerance: float = 1e-3, settled: bool = True) -> bool:
         """Block until the last motion has ended and the arm is within ``tolerance`` [rad] of its target.
 
         Args:
             timeout: Longest wait [s] on the backend's clock (simulated time for the simulation).
             tolerance: Largest remaining joint error [rad] that counts as reached.
+            settled: Also wait for the arm and the fingers to come to rest. False: within ``tolerance``
+                once the trajectory has ended is enough (the servos may still be taking up the last of it;
+                where nothing needs the arm still, such as letting a part go over a bin).
 
         Returns:
             True when reached, False when the timeout passed first.
@@ -385,7 +389,7 @@ class Controller(ABC):
                 raise SafetyLimitError("reach tolerance [rad]", tolerance, (0.0, safety.MAX_REACH_TOLERANCE))
         except SafetyLimitError as exc:
             raise self._refuse(exc) from None
-        return bool(self._wait_until_reached(timeout, tolerance))
+        return bool(self._wait_until_reached(timeout, tolerance, bool(settled)))
 
     def wait_until_clock(self, t: float) -> None:
         """Let the backend's clock reach ``t`` [s] while the current motion (if any) goes on; returns at once

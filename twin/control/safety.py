@@ -30,9 +30,11 @@ N_JOINTS = 6
 # values (twin.sim.robot_spec, parsed once without MuJoCo); the MJCF holds no speed or acceleration limits.
 #: UR5e datasheet: 180 deg/s on every joint.
 UR5E_QD_MAX = np.full(N_JOINTS, np.pi)
-#: Joint accelerations [rad/s^2]. UR publishes none; these are chosen so that the servos track within
-#: millimetres (UR's own movej default is 1.4 rad/s^2); the light wrists get twice the big joints'.
-UR5E_QDD_MAX = np.array([4.0, 4.0, 4.0, 8.0, 8.0, 8.0])
+#: Joint accelerations [rad/s^2]. UR publishes no limit (its controller takes movej accelerations up to
+#: 40 rad/s^2, ur_rtde's bound; its MoveIt config uses 5 rad/s^2 "chosen conservatively"); these keep a part
+#: held in 40 N fingers and let the servos track within a millimetre or two (measured at the end of a carry),
+#: the light wrists 1.5 times the big joints'.
+UR5E_QDD_MAX = np.array([8.0, 8.0, 8.0, 12.0, 12.0, 12.0])
 
 
 @dataclass(frozen=True)

@@ -414,7 +414,7 @@ class SerialController(Controller):
             self._errors.append(message)
             raise CabinetFaultError(message)
 
-    def _wait_until_reached(self, timeout: float, tolerance: float) -> bool:
+    def _wait_until_reached(self, timeout: float, tolerance: float, settled: bool) -> bool:
         self._raise_pump_error()
         # ``timeout`` on the cabinet's clock where STATUS reports it (from the first poll, at once), with a
         # backstop on the host's; the host's clock alone otherwise
@@ -434,7 +434,8 @@ class SerialController(Controller):
                 self._check_fault(status)
                 q = np.asarray(status.q)
                 target = self._target if self._target is not None else q
-                reached = not streaming and status.at_rest and np.abs(q - target).max() <= tolerance
+                still = status.at_rest if settled else not status.moving  # SETTLING counts where it may
+                reached = not streaming and still and np.abs(q - target).max() <= tolerance
                 if reached:
                     self._finish_move(status)
                     return True

@@ -255,9 +255,11 @@ class SimController(Controller):
             k = min(n, HOLD_CHUNK)
             self._integrate(self._hold, k * dt)
             sim.data.ctrl[sim.arm_actuator_ids] = self._hold + self._integral
+            self._servos.advance_gripper(k * dt)
             sim.step(k)
             n -= k
         for _ in range(n):
+            self._servos.advance_gripper(dt)
             if self._traj is None:
                 self._integrate(self._hold, dt)
                 sim.data.ctrl[sim.arm_actuator_ids] = self._hold + self._integral
@@ -295,29 +297,31 @@ class SimController(Controller):
             if left > 0:  # whole physics steps, the clock at or just past t
                 self._step(int(np.ceil(left / self._sim.model.opt.timestep - 1e-9)))
 
-    def _reached(self, tolerance: float) -> bool:
+    def _reached(self, tolerance: float, settled: bool) -> bool:
         return (
-            self._traj is None and np.abs(self._sim.arm_qpos - self._hold).max() < tolerance and self._servos.at_rest()
+            self._traj is None
+            and np.abs(self._sim.arm_qpos - self._hold).max() < tolerance
+            and (not settled or self._servos.at_rest())
         )
 
-    def _wait_until_reached(self, timeout: float, tolerance: float) -> bool:
+    def _wait_until_reached(self, timeout: float, tolerance: float, settled: bool) -> bool:
         if self.realtime:
             deadline = time.monotonic() + timeout / self.pace
             while time.monotonic() < deadline:
                 with self._lock:
-                    if self._reached(tolerance):
+                    if self._reached(tolerance, settled):
                         return True
                 time.sleep(0.005)
             with self._lock:
-                return self._reached(tolerance)
+                return self._reached(tolerance, settled)
         with self._lock:
             t_end = self._sim.data.time + timeout
             chunk = self._steps(CHECK_PERIOD)
             while self._sim.data.time < t_end:
-                if self._reached(tolerance):
+                if self._reached(tolerance, settled):
                     return True
                 self._step(chunk)
-            return self._reached(tolerance)
+            return self._reached(tolerance, settled)
 
     def _realtime_loop(self) -> None:
         chunk = self._steps(CHECK_PERIOD / 2)

@@ -17,7 +17,9 @@ kv 400 servos puts the TCP centimetres behind a plan.
 
 Gripper: a force-limited position servo on a fixed tendon, the sum of both finger slides: command
 ``max_opening - opening`` [m], squeeze force per finger saturating at the actuator's forcerange [N], which
-a command may change at run time. Contacts with the parts are physical.
+a command may change at run time. Like a Robotiq 2F-85's controller, the servo moves its setpoint to a new
+opening at GRIPPER_SPEED (the stepping loop calls :meth:`ArmServos.advance_gripper`), not in one jump.
+Contacts with the parts are physical.
 """
 
 from __future__ import annotations
@@ -33,6 +35,9 @@ REST_JOINT_SPEED = 2e-3
 REST_FINGER_SPEED = 2e-3
 #: Time [s] after a gripper command before the fingers may count as at rest (they start from rest).
 GRIPPER_MIN_TRAVEL_TIME = 0.05
+#: Speed [m/s] at which the gripper servo's setpoint (the opening between the pads) moves to a commanded
+#: opening: a Robotiq 2F-85's fastest, 150 mm/s (it closes at 20..150 mm/s).
+GRIPPER_SPEED = 0.15
 #: Finger slide joints of the gripper attached to the cell.
 FINGER_JOINTS: tuple[str, ...] = ("gripper/left_finger_joint", "gripper/right_finger_joint")
 
@@ -70,6 +75,8 @@ class ArmServos:
         self.grip_force = float(m.actuator_forcerange[self.grip_id, 1]) if self.has_gripper else 0.0
         #: Simulated time [s] before which the fingers do not count as at rest (after a gripper command).
         self.gripper_busy_until = 0.0
+        #: Where the grip servo's setpoint is going [m of tendon] (None: it is there).
+        self._grip_goal: float | None = None
         self._mulM_in = np.zeros(m.nv)
         self._mulM_out = np.zeros(m.nv)
 
@@ -111,5 +118,22 @@ class ArmServos:
             self.grip_force = float(force)
             m.actuator_forcerange[a] = (-force, force)
         lo, hi = m.actuator_ctrlrange[a]
-        self.sim.data.ctrl[a] = float(np.clip(self.max_opening - opening, lo, hi))
+        self._grip_goal = goal = float(np.clip(self.max_opening - opening, lo, hi))
+        setpoint, measured = float(self.sim.data.ctrl[a]), float(self.sim.data.ten_length[self.grip_tendon])
+        if (goal - setpoint) * (measured - setpoint) > 0:
+            # the fingers stand between the setpoint and the new goal (stopped on a part, the setpoint closed
+            # on past them): they move off at once, from where they are, not once the setpoint is back
+            self.sim.data.ctrl[a] = measured
         self.gripper_busy_until = float(self.sim.data.time) + GRIPPER_MIN_TRAVEL_TIME
+
+    def advance_gripper(self, dt: float) -> None:
+        """Move the grip servo's setpoint ``dt`` [s] further towards the commanded opening, at GRIPPER_SPEED
+        (before the physics steps that ``dt`` stands for; a no-op once it is there)."""
+        if self._grip_goal is None:
+            return
+        ctrl = self.sim.data.ctrl
+        now, step = float(ctrl[self.grip_id]), GRIPPER_SPEED * dt
+        if abs(self._grip_goal - now) <= step:
+            ctrl[self.grip_id], self._grip_goal = self._grip_goal, None
+        else:
+            ctrl[self.grip_id] = now + np.copysign(step, self._grip_goal - now)
