@@ -249,10 +249,11 @@ def test_short_episode_clears_the_table_into_the_right_bins(detector, calibratio
         if p.outcome == PLACED:
             assert {"approach", "grasp", "carry", "place"} <= set(p.phases)
     # the simulated clock stands while the host computes: each frame's detections cost perception_time
-    # on it, except where they were found while the arm moved (the check frame taken while carrying, the
-    # next look while rising from the bin): only the frames from the observe pose are waited for
+    # on it, except where they were found while the arm moved (the check frame taken while carrying):
+    # only the frames from the observe pose are waited for; the check frame is also the next pick's look,
+    # so a clean pick takes one frame (plus the first look and the last, from the observe pose)
     assert rec.perception_time == CellConfig().perception_time
-    assert rec.frames >= 2 * rec.placed + 1
+    assert rec.placed + 1 <= rec.frames <= rec.placed + 3
     assert rec.phases["perception"] <= 2 * rec.perception_time + 1e-9
     assert len(rec.perception_wall) == rec.frames
 

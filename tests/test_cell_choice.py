@@ -16,6 +16,7 @@ from twin.cell.choice import (
     known_classes,
     max_resting_height,
     maybe_under,
+    pushed_aside,
     same_part,
     screen_views,
     still_there,
@@ -197,6 +198,15 @@ def test_held_class_from_the_frame_over_the_bin():
     assert still_there(neighbour, footprint + 0.001) and not still_there(neighbour, footprint + 0.02)
     assert held_class(target, before, [far], CFG, footprint) == ("valve", "target left the table")
     assert held_class(target, before, [far], CFG, np.zeros((0, 2)))[0] is None  # its footprint is empty now
+    # the neighbour is seen again a few centimetres away: pushed aside, not taken along (but another class's
+    # newcomer, or one beyond neighbour_radius, is not it)
+    pushed = part("elbow", box=(180, 110, 220, 150), xy=(0.58, 0.03))
+    assert pushed_aside(neighbour, [pushed], CFG.neighbour_radius)
+    assert held_class(target, before, [pushed, far], CFG) == ("valve", "target left the table")
+    assert (
+        held_class(target, before, [part("tee_valve", box=(180, 110, 220, 150), xy=(0.58, 0.03)), far], CFG)[0] is None
+    )
+    assert held_class(target, before, [part("elbow", box=(300, 110, 340, 150), xy=(0.70, 0.03)), far], CFG)[0] is None
     # an unsure neighbour vanished: unclear, set aside
     unsure = part("elbow", score=0.4, box=(150, 100, 190, 140), xy=(0.55, 0.0))
     assert held_class(target, [target, unsure], [target], CFG) == (

@@ -38,15 +38,18 @@ def carry():
     return lift.then(plan_joint_move(lift.end, q_bin, LIMITS.qd_max, LIMITS.qdd_max, v_start=lift.velocities[-1]))
 
 
-def test_the_check_frame_is_taken_as_the_arm_leaves_the_cameras_view(carry) -> None:
+def test_the_check_frame_is_taken_out_of_the_cameras_view_as_late_as_its_detections_allow(carry) -> None:
     layout = sim_layout()
     t = clear_time(layout, carry)
     assert t is not None and 0.0 < t < carry.duration
     clear = [layout.camera_clear(p) for p in tcp_positions(carry.positions)]
     k = int(np.searchsorted(carry.times, t))
     assert all(clear[k:]) and not clear[k - 1]  # the first sample from which the view stays clear
-    # it is used while the arm moves only when the detections are ready before the carry ends
-    assert check_time(layout, carry, perception_time=0.5 * (carry.duration - t)) == t
+    # the check frame is taken as late as its detections are ready when the carry ends, and only with the
+    # arm out of the view
+    half = 0.5 * (carry.duration - t)
+    assert check_time(layout, carry, perception_time=half) == pytest.approx(carry.duration - half)
+    assert check_time(layout, carry, perception_time=carry.duration - t) == pytest.approx(t)
     assert check_time(layout, carry, perception_time=carry.duration - t + 0.01) is None
     # a motion that ends over the table never gives a clear view
     back = plan_joint_move(carry.end, carry.start, LIMITS.qd_max, LIMITS.qdd_max)

@@ -171,20 +171,24 @@ def held_class(
 
     ``target`` was picked from the views ``chosen_from``; ``seen_now`` are the views of the frame over
     the bin. A neighbour within ``config.neighbour_radius`` [m] has vanished when its detection is not
-    seen again and, with ``occupied_now`` (base-frame (x, y) [m] of the new frame's points above the
-    table, :meth:`Perception.occupied_xy`), when its footprint is no longer occupied either (a detection
-    can change or drop out while the part lies where it lay: :func:`still_there`). The target left the
+    seen again, when no new detection of its class lies within ``neighbour_radius`` of where it lay (the
+    fingers pushed it aside: :func:`pushed_aside`) and, with ``occupied_now`` (base-frame (x, y) [m] of the
+    new frame's points above the table, :meth:`Perception.occupied_xy`), when its footprint is no longer
+    occupied either (a detection can change or drop out while the part lies where it lay:
+    :func:`still_there`). The target left the
     table: the class it was detected as, unless a neighbour of another class vanished with it (both may
     hang in the fingers: None). The target is still there (the grasp took a neighbour): the class of the
     one confident neighbour that vanished, or None (unknown) if there is not exactly one. Returns (class
     or None, a note).
     """
+    new = [w for w in seen_now if not any(same_part(v, w, config.same_part_iou) for v in chosen_from)]
     gone = [
         v
         for v in chosen_from
         if v is not target
         and np.linalg.norm(v.position[:2] - target.position[:2]) <= config.neighbour_radius
         and not any(same_part(v, w, config.same_part_iou) for w in seen_now)
+        and not pushed_aside(v, new, config.neighbour_radius)
         and not (occupied_now is not None and still_there(v, occupied_now))
     ]
     if not any(same_part(target, w, config.same_part_iou) for w in seen_now):
@@ -197,6 +201,17 @@ def held_class(
         cls = sure[0].detection.class_name
         return cls, f"target still on the table; took the {cls} beside it"
     return None, "target still on the table; what was taken is unclear"
+
+
+def pushed_aside(view: PartView, new: Sequence[PartView], radius: float) -> bool:
+    """Whether the part of ``view``, no longer where it lay, lies elsewhere on the table: one of ``new``
+    (detections of the later frame that match none of the earlier one) is of its class within ``radius``
+    [m] of where it was (the fingers or the lifted part pushed it; it was not taken along)."""
+    return any(
+        w.detection.class_name == view.detection.class_name
+        and np.linalg.norm(w.position[:2] - view.position[:2]) <= radius
+        for w in new
+    )
 
 
 #: Share of a part's footprint that must still be occupied in a later frame for it to lie there still,

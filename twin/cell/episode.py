@@ -503,6 +503,7 @@ class SortingCell:
         stops_over = verify and check_at is None
         running = self.arm.start("transfer", carry if stops_over else carry.then(place.descend), speed=speed)
         held: str | None = pick.cls
+        check_look: Look | None = None  # the frame over the bin: the table as the next pick will find it
         if check_at is not None:
             ctrl.wait_until_clock(running.started + check_at)
             if ctrl.read_gripper() < cfg.min_held_opening:
@@ -519,6 +520,7 @@ class SortingCell:
                     self.arm.run("lift", self.arm.move_to(place.descend.start, speed))
                 self._reroute(attempt, pick, held, over_bin, place.T_above)
                 return
+            check_look = over_bin
         # over a bin the part is let go as soon as the arm is within free_tolerance of the release pose, still
         # settling: the fingers open while the servos take up the last millimetres
         arrived = self.arm.finish(
@@ -550,6 +552,7 @@ class SortingCell:
                 if held != pick.cls:
                     self._reroute(attempt, pick, held, over_bin, place.T_above)
                     return
+                check_look = over_bin
             arrived = self.arm.run("descend", place.descend, may_block=True, speed=speed)
         if not arrived:
             self.arm.stop()  # something higher than expected under the part: release where the arm stopped
@@ -563,6 +566,12 @@ class SortingCell:
         if pick.set_aside_to is None and not self.layout.camera_clear(self.ik.forward(retreat.end)[:3, 3]):
             retreat = retreat.then(self.arm.observe_move(retreat.end))  # on to where the camera sees the table
         # (after a set-aside the gripper is checked over the table first: _pick_and_place)
+        if check_look is not None:
+            # the frame that checked the hold, taken at most perception_time before the release, is the next
+            # look: the table has not changed since (the part went into the bin)
+            self._next_look = check_look
+            self.arm.run("retreat", retreat)
+            return
         # the next frame is taken as soon as the rising arm is out of the camera's view, and its detections
         # are found while it rises on
         clear_at = clear_time(self.layout, retreat)

@@ -445,9 +445,11 @@ def clear_time(layout: CellLayout, trajectory: JointTrajectory) -> float | None:
 
 
 def check_time(layout: CellLayout, carry: JointTrajectory, perception_time: float) -> float | None:
-    """When [s into ``carry``] to take the frame that checks which part is held: as the arm leaves the
-    camera's view (:func:`clear_time`), if the detections are then ready (``perception_time`` [s] later)
-    before ``carry`` (the carry and the descent into the bin: the release waits for them) ends; None if
-    not (the arm has to stop over the place for them)."""
+    """When [s into ``carry``] to take the frame that checks which part is held: as late as its detections
+    are still ready (``perception_time`` [s] later) when ``carry`` (the carry and the descent into the bin:
+    the release waits for them) ends, with the arm out of the camera's view (:func:`clear_time`) from then
+    on; None if the arm leaves the view too late (it has to stop over the place for them). As late as that,
+    the parts the pick disturbed have come to rest, and the frame serves the next pick too."""
     t = clear_time(layout, carry)
-    return t if t is not None and t + perception_time <= carry.duration else None
+    latest = carry.duration - perception_time
+    return latest if t is not None and t <= latest else None
