@@ -21,11 +21,12 @@ from twin.scene.catalog import part_classes
 
 #: Pick thresholds above the floor for the classes the shipped detector confuses, measured by
 #: benchmarks/bench_class_confidence.py on 300 development tables (seeds 200..499, one frame each,
-#: detections matched to the true parts at IoU 0.5) for the YOLOv5s-I shipped on 2026-12-15 (640 px); each
-#: is the lowest score at which at most 0.5 % of that class's detections are another part: predicted tee
-#: valves 4 of 414 wrong at >= 0.6, 2 of 398 at >= 0.7; valves 3 of 399 at >= 0.6, 1 of 342 at >= 0.7.
-#: Flange couplings 1 of 420 and six-port valves 1 of 439 at >= 0.6; elbows and screwdrivers none at >= 0.6.
-CLASS_PICK_CONFIDENCE = {"tee_valve": 0.7, "valve": 0.7}
+#: detections matched to the true parts at IoU 0.5) for the YOLOv5s-I shipped on 2026-12-24 (640 px, 34
+#: epochs); each is the lowest score at which at most 0.5 % of that class's detections are another part:
+#: predicted valves 4 of 427 wrong at >= 0.6, 2 of 401 at >= 0.7. At >= 0.6: six-port valves 2 of 439,
+#: elbows 1 of 382, flange couplings 1 of 421, tee valves 0 of 418 (0.7 for the weights before), screwdrivers
+#: 0 of 363.
+CLASS_PICK_CONFIDENCE = {"valve": 0.7}
 
 #: What the cell runs its detector on unless told otherwise (twin.detect.config.RUNTIMES): ONNX Runtime,
 #: as a cell deployed on a CPU would (the same detections as torch, faster: 0.20 s against 0.23 s a 640x480
