@@ -108,12 +108,12 @@ def test_covers_needs_a_fifth_of_the_box():
 
 
 def test_class_thresholds_split_sure_from_unsure():
-    views = [part("tee_valve", score=0.65, xy=(0.4, 0.0)), part("screwdriver", score=0.65, xy=(0.6, 0.0))]
+    views = [part("valve", score=0.65, xy=(0.4, 0.0)), part("screwdriver", score=0.65, xy=(0.6, 0.0))]
     found = order(views)
     assert [v.detection.class_name for v in found.sure] == ["screwdriver"]  # 0.6 floor
-    assert [v.detection.class_name for v in found.unsure] == ["tee_valve"]  # its own 0.7
+    assert [v.detection.class_name for v in found.unsure] == ["valve"]  # its own 0.7
     assert found.left == []
-    assert CFG.confidence_for("tee_valve") == 0.7 and CFG.confidence_for("elbow") == 0.6
+    assert CFG.confidence_for("valve") == 0.7 and CFG.confidence_for("elbow") == 0.6
 
 
 def test_parts_failed_too_often_or_set_aside_too_often_are_left_with_the_reason():
