@@ -19,8 +19,6 @@ from pathlib import Path
 
 from twin.cell.config import CELL_RUNTIME, CellConfig
 from twin.cell.simulated import SimEpisode
-from twin.detect.config import RUNTIMES
-from twin.errors import ConfigError
 from twin.executor import Executor, TaskDone, TaskFailure, worker_env
 
 
@@ -121,14 +119,9 @@ def run_campaign(
         runtime: What the workers run it on (twin.detect.infer.RUNTIMES); for ONNX Runtime it is exported
             here first, once (twin.detect.export.cached_onnx), not by every worker at the same time.
     """
-    from twin.detect.infer import weights_path
+    from twin.detect.infer import runtime_model
 
-    if runtime not in RUNTIMES:
-        raise ConfigError(f"unknown detector runtime {runtime!r}; choose one of: {', '.join(RUNTIMES)}")
-    if runtime == "onnxruntime":
-        from twin.detect.export import cached_onnx
-
-        cached_onnx(weights_path(weights))
+    runtime_model(weights, runtime)  # checked, and exported here once
     results: list[EpisodeResult] = []
     crashed: list[TaskFailure] = []
     interrupted = False

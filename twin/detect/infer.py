@@ -219,6 +219,19 @@ def weights_path(weights: str | Path | None = None) -> Path:
     return path
 
 
+def runtime_model(weights: str | Path | None, runtime: str) -> Path | None:
+    """The ONNX file ``runtime`` runs the checkpoint ``weights`` (:func:`weights_path`) from: its export
+    (:func:`twin.detect.export.cached_onnx`, made here if it is not yet cached) for ONNX Runtime, None for
+    torch. ConfigError for a runtime not in :data:`RUNTIMES`."""
+    if runtime not in RUNTIMES:
+        raise ConfigError(f"unknown detector runtime {runtime!r}; choose one of: {', '.join(RUNTIMES)}")
+    if runtime == "torch":
+        return None
+    from twin.detect.export import cached_onnx
+
+    return cached_onnx(weights_path(weights))
+
+
 def load_detector(
     weights: str | Path | None = None,
     *,
@@ -240,12 +253,8 @@ def load_detector(
         imgsz: Letterbox side [px] (default: the model's own).
         **kwargs: conf_threshold, iou_threshold, max_det, rect (see :class:`BaseDetector`).
     """
-    if runtime not in RUNTIMES:
-        raise ConfigError(f"unknown detector runtime {runtime!r}; choose one of: {', '.join(RUNTIMES)}")
-    if onnx is None and runtime == "onnxruntime":
-        from twin.detect.export import cached_onnx
-
-        onnx = cached_onnx(weights_path(weights))
+    if onnx is None:
+        onnx = runtime_model(weights, runtime)
     if onnx is not None:
         from twin.detect.export import OnnxDetector
 
