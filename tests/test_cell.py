@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -24,7 +25,7 @@ from twin.cell.grasp import (
 from twin.cell.layout import CellLayout, sim_layout
 from twin.cell.motion import cell_ik
 from twin.cell.perception import CELL, HeightMap, Perception
-from twin.cell.placing import free_spot
+from twin.cell.placing import free_spot, release_offset
 from twin.cell.records import MISSED, PLACED, EpisodeObserver, EpisodeRecord
 from twin.cell.report import FrameKeeper, format_summary, summarise
 from twin.cell.simulated import load_perception, run_sim_episode
@@ -86,6 +87,24 @@ def test_grasp_avoids_a_tall_neighbour_where_the_finger_would_land():
     g = GraspPlanner().plan(hm, "valve")
     assert g is not None
     assert abs(g.T_base_tcp[:2, 1][1]) > 0.9  # closes along y instead
+
+
+def test_a_retry_avoids_the_grasp_that_failed_and_falls_back_to_it_alone():
+    first = GraspPlanner().plan(box_map(), "valve")
+    again = GraspPlanner().plan(box_map(), "valve", avoid=[first])
+    assert again is not None
+    moved = np.linalg.norm(again.T_base_tcp[:2, 3] - first.T_base_tcp[:2, 3])
+    turned = abs(float(np.angle(np.exp(2j * (again.closing_angle - first.closing_angle))))) / 2
+    assert moved > 0.015 or turned > np.deg2rad(20)  # another place or another closing direction
+    # a grasp elsewhere on the table, or across the part, leaves the choice as it was
+    elsewhere = dataclasses.replace(first, T_base_tcp=top_down_pose([0.5, 0.5, first.height], 0.0))
+    assert GraspPlanner().plan(box_map(), "valve", avoid=[elsewhere]).T_base_tcp == pytest.approx(first.T_base_tcp)
+    # a part with a single valid grasp (a 20 mm cube whose other sides are hemmed in) gets that one again
+    walls = [((10, 50), (17, 23), 0.06), ((10, 50), (37, 43), 0.06)]
+    hm = box_map(box=((25, 35), (25, 35)), extra=walls)
+    only = GraspPlanner().plan(hm, "valve")
+    assert only is not None
+    assert GraspPlanner().plan(hm, "valve", avoid=[only]).T_base_tcp == pytest.approx(only.T_base_tcp)
 
 
 def test_the_descent_starts_above_a_tall_neighbour():
@@ -196,10 +215,11 @@ def test_arm_is_out_of_view_where_the_loop_captures():
 
 def test_every_bin_release_pose_is_reachable():
     layout, ik = sim_layout(), cell_ik()
-    for b in layout.bins.values():
+    for cls, b in layout.bins.items():
         for k in range(5):
-            p = b.release_position(0.05) + b.release_offset(k, 0.1)
-            assert ik.solve(top_down_pose(p, np.pi / 4), READY_QPOS).converged, (b.cls, k)
+            p = b.release_position(0.05) + release_offset(cls, b, k)
+            for yaw in (0.0, np.pi / 4):
+                assert ik.solve(top_down_pose(p, yaw), READY_QPOS).converged, (b.cls, k, yaw)
 
 
 def test_layout_json_round_trip_and_errors():

@@ -14,7 +14,10 @@ from twin.cell.placing import (
     carry_clearances,
     carry_height,
     free_spot,
-    pile_rise,
+    is_square,
+    layer_slots,
+    pile_height,
+    release_offset,
     release_poses,
     release_position,
     set_aside_poses,
@@ -51,9 +54,30 @@ def test_bin_fill_counts_and_piles_without_changing_the_old_value():
     one = empty.with_part("valve", LAYOUT)
     assert empty.count("valve") == 0 and empty.pile("valve") == 0.0
     assert one.count("valve") == 1 and one.count("elbow") == 0
-    # a valve (118 x 49 x 40 mm) lying flat covers 5.8e-3 m^2 of the 0.04 m^2 floor: 0.15 of a 40 mm layer
-    assert one.pile("valve") == pytest.approx(0.040 * 0.118 * 0.049 / 0.04)
-    assert fill_with("valve", 4).pile("valve") == pytest.approx(4 * pile_rise("valve", BINS["valve"]))
+    # valves (118 x 49 x 40 mm) lie four to a 20 cm floor: one 40 mm layer for the first four, two for five
+    assert layer_slots("valve", BINS["valve"]) == (1, 4)
+    assert one.pile("valve") == pytest.approx(0.040)
+    assert fill_with("valve", 4).pile("valve") == pytest.approx(0.040)
+    assert fill_with("valve", 5).pile("valve") == pytest.approx(0.080)
+
+
+def test_a_part_that_fills_the_floor_alone_piles_a_layer_each():
+    # the six-port valve (132 x 126 x 81 mm) in a 20 cm square bin: one per layer, a wall's height each
+    square = BINS["valve"]
+    assert layer_slots("six_port_valve", square) == (1, 1)
+    assert [pile_height("six_port_valve", square, n) for n in (1, 2, 3)] == pytest.approx([0.081, 0.162, 0.243])
+    # a bin 32 cm long holds two side by side, with their sides along the bin's, one in each half
+    long = Bin("six_port_valve", (0.4, 0.5, 0.008), (0.1, 0.16), 0.08)
+    assert layer_slots("six_port_valve", long) == (1, 2)
+    assert [pile_height("six_port_valve", long, n) for n in (1, 2, 3)] == pytest.approx([0.081, 0.081, 0.162])
+    assert is_square("six_port_valve") and not is_square("valve")
+    slots = [release_offset("six_port_valve", long, k) for k in range(3)]
+    assert slots[0][1] == pytest.approx(-0.08) and slots[1][1] == pytest.approx(0.08)
+    assert np.allclose(slots[2], slots[0])  # the next layer starts over
+    size = sorted(part_info("six_port_valve").size)
+    for off in slots[:2]:  # each valve inside the walls and the two apart
+        assert abs(off[1]) + size[2] / 2 <= long.half_size[1]
+    assert abs(slots[1][1] - slots[0][1]) >= size[2]
 
 
 def test_bins_fill_spread_over_the_floor():
@@ -100,6 +124,15 @@ def test_release_poses_lay_the_part_along_a_diagonal_with_the_least_wrist_turn()
         # the closing axis at 45 degrees to the bin's sides: the part's long axis along a diagonal
         assert np.cos(4 * yaw_of(T)) == pytest.approx(-1.0)
     assert np.allclose(release_poses(poses[0][:3, 3], T_held)[0], poses[0])
+
+
+def test_a_square_part_is_released_with_its_sides_along_the_bins():
+    T_held = top_down_pose([0.5, 0.0, 0.2], 0.3)
+    poses = bin_release_poses(LAYOUT, BinFill(), "elbow", 0.02, T_held, CFG)
+    assert len(poses) == 4
+    for T in poses:
+        assert np.cos(4 * yaw_of(T)) == pytest.approx(1.0)  # the closing axis along a side
+    assert np.allclose(poses[0], release_poses(poses[0][:3, 3], T_held, diagonal=False)[0])
 
 
 def test_set_aside_poses_put_the_part_down_on_the_spot_a_quarter_turn_round():

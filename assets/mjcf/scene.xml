@@ -89,8 +89,11 @@
               resolution="640 480" sensorsize="0.00384 0.00288" focalpixel="612 611" principalpixel="5.5 1.5"/>
     </body>
 
-    <!-- Six sorting bins, one per part class: 19.4 x 19.4 cm inside, 9 cm deep (the 13 cm six-port
-         valve fits with room to spare). The labelled wall faces the work area. -->
+    <!-- Six sorting bins, one per part class: 19.4 x 19.4 cm inside, 9 cm deep. The six-port valve's
+         (132 x 126 x 81 mm: one to a 19.4 cm floor, and a third valve lay 16 cm up and slid off into the
+         next bin) reaches 12 cm further out, to the table's edge: 19.4 x 31.4 cm, two valves side by
+         side. The extension (its last three geoms, the outer wall moved out) lies outside the camera's
+         view, so the frames are the same as with the square bin. The labelled wall faces the work area. -->
     <body name="bin_screwdriver" pos="0.20 -0.47 0">
       <geom class="bin" size="0.105 0.105 0.004" pos="0 0 0.004"/>
       <geom class="bin" size="0.105 0.004 0.045" pos="0 -0.101 0.045"/>
@@ -126,9 +129,12 @@
     <body name="bin_six_port_valve" pos="0.42 0.47 0">
       <geom class="bin" size="0.105 0.105 0.004" pos="0 0 0.004"/>
       <geom class="bin" size="0.105 0.004 0.045" pos="0 -0.101 0.045" material="label_six_port_valve"/>
-      <geom class="bin" size="0.105 0.004 0.045" pos="0 0.101 0.045"/>
+      <geom class="bin" size="0.105 0.004 0.045" pos="0 0.221 0.045"/>
       <geom class="bin" size="0.004 0.097 0.045" pos="-0.101 0 0.045"/>
       <geom class="bin" size="0.004 0.097 0.045" pos="0.101 0 0.045"/>
+      <geom class="bin" size="0.105 0.06 0.004" pos="0 0.165 0.004"/>
+      <geom class="bin" size="0.004 0.06 0.045" pos="-0.101 0.157 0.045"/>
+      <geom class="bin" size="0.004 0.06 0.045" pos="0.101 0.157 0.045"/>
       <site name="bin_six_port_valve" pos="0 0 0.008" size="0.01" group="5"/>
     </body>
     <body name="bin_flange_coupling" pos="0.64 0.47 0">

@@ -140,6 +140,7 @@ class SortingCell:
         self.observers = list(observers)
         self.ik = ik or cell_ik(self.config.shoulder_lift_range)
         self.planner = GraspPlanner()
+        self._failed_grasps: list[Grasp] = []  # grasps that failed this episode: a retry tries the part another way
         self.arm = CellArm(controller, self.ik, layout, self.config, self.observers, READY_QPOS)
         self.bin_fill = BinFill()
         self._stop = threading.Event()
@@ -160,6 +161,7 @@ class SortingCell:
         failed = SpotCounter(cfg.same_spot)  # failed picks per spot
         set_aside = SpotCounter(cfg.same_spot)  # set-asides of unsure parts per spot they were put down
         failures = 0
+        self._failed_grasps = []
         looked_again = False  # whether the last frame was the second look from the observe pose
         self._next_look = None
         self._timer = timer = PhaseTimer(self.arm.clock)
@@ -228,6 +230,7 @@ class SortingCell:
                 else:
                     failures += 1
                     failed.add(view.position)
+                    self._failed_grasps.append(chosen.grasp)
                     if failures >= cfg.max_failures:
                         rec.stop_reason = f"{failures} failed picks in a row"
                         break
@@ -301,7 +304,9 @@ class SortingCell:
         for group, setting_aside in ((found.sure, False), (found.unsure, True)):
             for v in group:
                 assert v.height_map is not None  # choice.screen_views keeps only views with a height map
-                grasp = self.planner.plan(v.height_map, v.detection.class_name, self.layout.table_height)
+                grasp = self.planner.plan(
+                    v.height_map, v.detection.class_name, self.layout.table_height, avoid=self._failed_grasps
+                )
                 if grasp is None:
                     top = float(v.position[2]) - self.layout.table_height
                     stands = cfg.topple_standing and choice.stands_up(v.detection.class_name, top)

@@ -14,15 +14,17 @@ run of obstacle cells through the part, so that run must
 * leave the palm above the fingers clear of anything taller (a part on a pile next to it).
 
 Among valid candidates the planner takes the one nearest the part's centroid seen from above (least
-torque on the pads), then the one with the most pad contact, then the narrowest. Per-class rules (the
-catalog's ``grasp_rule``) keep the fingers where the shape demands: the screwdriver by its handle (not
-the 6 mm shaft), the elbow across the pipe (not across both legs of the L).
+torque on the pads), then the one with the most pad contact, then the narrowest; a grasp that already
+failed on the part (it slipped, or closed on nothing) comes last, so a retry tries the part another way.
+Per-class rules (the catalog's ``grasp_rule``) keep the fingers where the shape demands: the screwdriver
+by its handle (not the 6 mm shaft), the elbow across the pipe (not across both legs of the L).
 
 Units: metres and radians; the grasp pose is ``T_base_tcp`` with the tool pointing down.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -64,6 +66,12 @@ APPROACH_TIP_CLEARANCE = 0.02
 APPROACH_RADIUS = float(np.hypot(PALM_HALF_CLOSING, PALM_HALF_JAW))
 #: Closing directions tried [rad] (the gripper is symmetric under a half turn).
 ANGLES = np.deg2rad(np.arange(0.0, 180.0, 15.0))
+#: A candidate within AVOID_RADIUS [m] and AVOID_ANGLE [rad] of a grasp that already failed on the part is
+#: the same grasp: the planner takes it only when nothing else is valid.
+AVOID_RADIUS = 0.015
+AVOID_ANGLE = np.deg2rad(20.0)
+#: What being such a grasp adds to a candidate's ranking key (more than any centroid distance in the map).
+AVOID_PENALTY = 1e4
 
 
 @dataclass(frozen=True)
@@ -131,6 +139,15 @@ def approach_clearance(hm: HeightMap, grasp: Grasp, minimum: float) -> float:
     return max(minimum, top + APPROACH_TIP_CLEARANCE + TIP_BELOW_TCP - grasp.height)
 
 
+def same_grasp(grasp: Grasp, xy: np.ndarray, closing_angle: float) -> np.ndarray:
+    """Which of the finger placements at base-frame points ``xy`` (N, 2) [m], closing along ``closing_angle``
+    [rad], are ``grasp`` again: within AVOID_RADIUS of it and AVOID_ANGLE of its closing direction (modulo a
+    half turn: the gripper is symmetric)."""
+    turn = abs(float(np.angle(np.exp(2j * (closing_angle - grasp.closing_angle))))) / 2
+    near = np.linalg.norm(np.asarray(xy, dtype=float).reshape(-1, 2) - grasp.T_base_tcp[:2, 3], axis=1) <= AVOID_RADIUS
+    return near & (turn <= AVOID_ANGLE)
+
+
 def gripper_yaw(closing_angle: float) -> float:
     """Yaw [rad] of :func:`top_down_pose` whose finger closing axis points along ``closing_angle``."""
     # top_down_pose flips y: the closing (gripper y) axis of yaw t is (sin t, -cos t)
@@ -166,8 +183,15 @@ class GraspPlanner:
     def __init__(self, rules: dict[str, GraspRule] | None = None):
         self.rules = dict(rules) if rules is not None else None
 
-    def plan(self, hm: HeightMap, cls: str, table_height: float = 0.0) -> Grasp | None:
-        """The best grasp of the part in ``hm``, or None when no finger placement is free and valid."""
+    def plan(
+        self, hm: HeightMap, cls: str, table_height: float = 0.0, avoid: Sequence[Grasp] = ()
+    ) -> Grasp | None:
+        """The best grasp of the part in ``hm``, or None when no finger placement is free and valid.
+
+        ``avoid``: grasps that failed on this part (they slipped, or the fingers closed on nothing): a
+        candidate in the same place with the same closing direction (:func:`same_grasp`) is taken only
+        when no other is valid, so that a retry tries the part another way.
+        """
         if not hm.part.any():
             return None
         rule = catalog_rule(cls) if self.rules is None else self.rules.get(cls, GraspRule())
@@ -204,6 +228,8 @@ class GraspPlanner:
                 dist = np.linalg.norm(xy - centroid, axis=1)
                 # nearest the centroid first (2 mm bins), then pad contact, then narrow
                 key = np.round(dist / 0.002) - contact * 0.5 + widths / 0.2
+                for g in avoid:
+                    key = key + AVOID_PENALTY * same_grasp(g, xy, angle)
                 i = int(np.argmin(key))
                 if best_key is None or key[i] < best_key:
                     best_key = key[i]

@@ -241,13 +241,16 @@ def _sim_layout(bin_classes: tuple[str, ...]) -> CellLayout:
     for cls in bin_classes:
         body = model.body(f"bin_{cls}")
         floor = model.site(f"bin_{cls}")
-        # inside half size = floor half size minus the wall thickness (walls are the body's 2nd..5th boxes)
+        # the inside: the box the bin's geoms span, less the wall thickness on each side (the first geom is
+        # the floor, the second a wall; a bin may be longer than its first floor box)
         geoms = np.flatnonzero(model.geom_bodyid == body.id)
-        floor_geom = geoms[0]
         wall = float(model.geom_size[geoms[1]][1])
         wall_top = float(model.geom_pos[geoms[1]][2] + model.geom_size[geoms[1]][2])
-        hx, hy = (float(s) - 2 * wall for s in model.geom_size[floor_geom][:2])
-        x, y, z = (body.pos + floor.pos).tolist()
+        pos, size = model.geom_pos[geoms][:, :2], model.geom_size[geoms][:, :2]
+        lo, hi = (pos - size).min(axis=0), (pos + size).max(axis=0)
+        hx, hy = ((hi - lo) / 2 - 2 * wall).tolist()
+        cx, cy = ((hi + lo) / 2).tolist()
+        x, y, z = (body.pos + floor.pos + [cx, cy, 0.0]).tolist()
         bins[cls] = Bin(cls, (x, y, z), (hx, hy), wall_top - z)
     m = PICK_MARGIN
     return CellLayout(

@@ -40,17 +40,52 @@ class BinFill:
 
     def with_part(self, cls: str, layout: CellLayout) -> BinFill:
         """The fill after one more part of class ``cls`` went into its bin."""
-        return BinFill(
-            {**self.counts, cls: self.count(cls) + 1},
-            {**self.piles, cls: self.pile(cls) + pile_rise(cls, layout.bin_for(cls))},
-        )
+        n = self.count(cls) + 1
+        return BinFill({**self.counts, cls: n}, {**self.piles, cls: pile_height(cls, layout.bin_for(cls), n)})
 
 
-def pile_rise(cls: str, bin_: Bin) -> float:
-    """How much [m] one part of class ``cls`` raises the pile in ``bin_``: a rough model in which parts lie
-    on their largest faces, about one layer (the part's smallest extent) per bin floor covered."""
-    size = sorted(part_info(cls).size)
-    return size[0] * (size[1] * size[2]) / (4 * bin_.half_size[0] * bin_.half_size[1])
+#: A part at least this wide for its length (footprint lying on its largest face) is "square": turned to a
+#: diagonal it would take more room, not less, so it is released with its sides along the bin's.
+SQUARE_ASPECT = 0.8
+
+
+def is_square(cls: str) -> bool:
+    """Whether a part of class ``cls`` lies about as wide as long (:data:`SQUARE_ASPECT`)."""
+    _, width, length = sorted(part_info(cls).size)
+    return width >= SQUARE_ASPECT * length
+
+
+def layer_slots(cls: str, bin_: Bin) -> tuple[int, int]:
+    """How many parts of class ``cls``, each on its largest face with its sides along the bin's, lie side by
+    side on ``bin_``'s floor along x and along y: the better of the two ways to turn them (at least 1 x 1)."""
+    _, width, length = sorted(part_info(cls).size)
+    fx, fy = 2 * bin_.half_size[0], 2 * bin_.half_size[1]
+    ways = [(int(fx // length), int(fy // width)), (int(fx // width), int(fy // length))]
+    nx, ny = max(ways, key=lambda w: w[0] * w[1])
+    return max(1, nx), max(1, ny)
+
+
+def pile_height(cls: str, bin_: Bin, count: int) -> float:
+    """Estimated height [m] of the pile of ``count`` parts of class ``cls`` in ``bin_``: whole layers of
+    :func:`layer_slots` parts, each as high as the part's smallest extent (a started layer counts whole: the
+    part lands anywhere on it). A six-port valve (132 x 126 x 81 mm) fills a 19.4 cm square floor alone."""
+    if count <= 0:
+        return 0.0
+    nx, ny = layer_slots(cls, bin_)
+    return -(-count // (nx * ny)) * sorted(part_info(cls).size)[0]
+
+
+def release_offset(cls: str, bin_: Bin, count: int) -> np.ndarray:
+    """Offset [m] from ``bin_``'s middle of the release point for the ``count``-th part of class ``cls``: a
+    square part (:func:`is_square`) goes to the slots of a layer (:func:`layer_slots`) in turn, where the
+    floor holds more than one; any other part to the quadrants in turn (:meth:`Bin.release_offset`)."""
+    nx, ny = layer_slots(cls, bin_)
+    if not is_square(cls) or nx * ny == 1:
+        return bin_.release_offset(count, max(part_info(cls).size))
+    k = count % (nx * ny)
+    i, j = k % nx, k // nx
+    hx, hy = bin_.half_size
+    return np.array([-hx + (2 * i + 1) * hx / nx, -hy + (2 * j + 1) * hy / ny, 0.0])
 
 
 def release_position(
@@ -62,18 +97,19 @@ def release_position(
     part was gripped: how far it hangs below the TCP, at most ``config.max_hang``."""
     bin_ = layout.bin_for(cls)
     hang = min(grasp_height, config.max_hang)
-    size = sorted(part_info(cls).size)
     above = bin_.release_position(hang, fill.pile(cls), config.release_clearance)
-    return above + bin_.release_offset(fill.count(cls), size[2])
+    return above + release_offset(cls, bin_, fill.count(cls))
 
 
-def release_poses(position: np.ndarray, T_held: np.ndarray) -> list[np.ndarray]:
+def release_poses(position: np.ndarray, T_held: np.ndarray, *, diagonal: bool = True) -> list[np.ndarray]:
     """Tool poses at ``position`` [m] over a bin, best first: the fingers' closing axis at 45 degrees to the
     bin's sides, so the part's long axis (across the closing axis) lies along a diagonal, the longest line
-    in the bin; the four such yaws ordered by how far the wrist turns from the yaw of ``T_held``."""
+    in the bin (or, without ``diagonal``, along the bin's sides: a square part takes least room so); the
+    four such yaws ordered by how far the wrist turns from the yaw of ``T_held``."""
     closing = T_held[:2, 1]
     now = np.arctan2(closing[1], closing[0])
-    diff = np.angle(np.exp(1j * (np.pi / 4 + np.arange(4) * np.pi / 2 - now)))
+    first = np.pi / 4 if diagonal else 0.0
+    diff = np.angle(np.exp(1j * (first + np.arange(4) * np.pi / 2 - now)))
     poses = []
     for d in diff[np.argsort(np.abs(diff))]:
         T = top_down_pose(position, 0.0)
@@ -86,8 +122,10 @@ def release_poses(position: np.ndarray, T_held: np.ndarray) -> list[np.ndarray]:
 def bin_release_poses(
     layout: CellLayout, fill: BinFill, cls: str, grasp_height: float, T_held: np.ndarray, config: CellConfig
 ) -> list[np.ndarray]:
-    """Release poses over the bin of ``cls`` (:func:`release_position`, :func:`release_poses`)."""
-    return release_poses(release_position(layout, fill, cls, grasp_height, config), T_held)
+    """Release poses over the bin of ``cls`` (:func:`release_position`, :func:`release_poses`: a square part
+    with its sides along the bin's)."""
+    position = release_position(layout, fill, cls, grasp_height, config)
+    return release_poses(position, T_held, diagonal=not is_square(cls))
 
 
 def set_aside_poses(T_grasp: np.ndarray, spot: np.ndarray, config: CellConfig) -> list[np.ndarray]:

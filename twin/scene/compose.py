@@ -40,7 +40,8 @@ ARENA_BYTES_PER_PART = 4 << 20
 
 
 #: Floor centres (x, y) [m] of the bins the simulated cell adds for classes beyond the six of scene.xml:
-#: behind the robot, out of the camera's view and away from the observe position; the same 19.4 cm bins.
+#: behind the robot, out of the camera's view and away from the observe position; 19.4 cm square bins like
+#: scene.xml's.
 EXTRA_BIN_SLOTS: tuple[tuple[float, float], ...] = ((-0.25, -0.30), (-0.25, 0.30), (-0.32, 0.0))
 #: Bin geometry of scene.xml [m]: floor half size, wall half thickness, wall half height.
 BIN_HALF, BIN_WALL, BIN_WALL_HALF_HEIGHT = 0.105, 0.004, 0.045
