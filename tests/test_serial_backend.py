@@ -468,10 +468,11 @@ def _record_queue_levels(emu) -> list[int]:
 def test_long_move_streams_within_the_window(transport):
     """A 31 s trajectory (3900 waypoints, 7x the cabinet's 512-slot queue) streams through without a NAK:
     the pump sends a batch only while the cabinet's predicted queue leaves room under the high water.
-    The cabinet runs 10x faster than real time, so the 30 s take about 3 s of wall time."""
+    The cabinet runs 5x faster than real time (at 10x it outran the host's pump on a loaded 2-core machine),
+    so the 30 s take about 6 s of wall time."""
     from twin.control.waypoint_stream import STREAM_HIGH_WATER, STREAM_PREDICTION_LEAD
 
-    with emulator(transport=transport, time_scale=10.0) as emu:
+    with emulator(transport=transport, time_scale=5.0) as emu:
         levels = _record_queue_levels(emu)
         with host(emu.url) as ctrl:
             q0 = ctrl.read_joints()
