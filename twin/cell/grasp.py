@@ -15,9 +15,10 @@ run of obstacle cells through the part, so that run must
 
 Among valid candidates the planner takes the one nearest the part's centroid seen from above (least
 torque on the pads), then the one with the most pad contact, then the narrowest; a grasp that already
-failed on the part (it slipped, or closed on nothing) comes last, so a retry tries the part another way.
-Per-class rules (the catalog's ``grasp_rule``) keep the fingers where the shape demands: the screwdriver
-by its handle (not the 6 mm shaft), the elbow across the pipe (not across both legs of the L).
+failed on the part (it slipped, closed on nothing, or its descent was blocked) comes last, so a retry
+tries the part another way. Per-class rules (the catalog's ``grasp_rule``) keep the fingers where the
+shape demands: the screwdriver by its handle (not the 6 mm shaft), the elbow across the pipe (not across
+both legs of the L).
 
 Units: metres and radians; the grasp pose is ``T_base_tcp`` with the tool pointing down.
 """
@@ -188,8 +189,8 @@ class GraspPlanner:
     ) -> Grasp | None:
         """The best grasp of the part in ``hm``, or None when no finger placement is free and valid.
 
-        ``avoid``: grasps that failed on this part (they slipped, or the fingers closed on nothing): a
-        candidate in the same place with the same closing direction (:func:`same_grasp`) is taken only
+        ``avoid``: grasps that failed on this part (they slipped, the fingers closed on nothing, or the descent
+        was blocked): a candidate in the same place with the same closing direction (:func:`same_grasp`) is taken only
         when no other is valid, so that a retry tries the part another way.
         """
         if not hm.part.any():
