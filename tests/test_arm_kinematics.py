@@ -42,6 +42,14 @@ def test_flange_matches_dh_table_over_200_random_configurations(rng: np.random.G
     assert worst_rot < 0.01  # degrees
 
 
+def test_tcp_positions_of_many_configurations_are_each_ones_tcp_pose(rng: np.random.Generator) -> None:
+    from twin.control.kinematics import tcp_pose, tcp_positions
+
+    qs = rng.uniform(-np.pi, np.pi, (300, 6))
+    np.testing.assert_array_equal(tcp_positions(qs), np.array([tcp_pose(q)[:3, 3] for q in qs]))
+    assert tcp_positions(qs[0]).shape == (1, 3) and tcp_positions(np.zeros((0, 6))).shape == (0, 3)
+
+
 def test_joint_limits_and_actuators() -> None:
     model = mujoco.MjModel.from_xml_path(str(mjcf_dir() / "ur5e.xml"))
     assert model.nu == 6

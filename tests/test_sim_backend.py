@@ -139,6 +139,45 @@ def test_backend_and_cabinet_share_one_servo_model() -> None:
     assert isinstance(VirtualCabinet(sim).servos, ArmServos)
 
 
+def _follow_step_by_step(sim: SimCell, traj, t0: float, steps: int, integral: np.ndarray) -> np.ndarray:
+    """The backend's servo law written out one physics step at a time (the reference its batched loop
+    must equal): the trajectory's sample at the time before the step, integral term, feed-forward."""
+    from twin.control.sim_backend import INTEGRAL_LIMIT, INTEGRAL_TIME
+    from twin.sim.servo import ArmServos
+
+    servos, dt = ArmServos(sim), sim.model.opt.timestep
+    for _ in range(steps):
+        q, qd, qdd = traj.sample(sim.data.time - t0)
+        error = q - sim.data.qpos[sim.arm_qpos_adr]
+        integral = np.clip(integral + error * (dt / INTEGRAL_TIME), -INTEGRAL_LIMIT, INTEGRAL_LIMIT)
+        sim.data.ctrl[sim.arm_actuator_ids] = servos.command(q + integral, qd, qdd)
+        sim.step(1)
+    return integral
+
+
+def test_the_batched_servo_loop_steps_exactly_like_the_servo_law_step_by_step() -> None:
+    """The backend samples a trajectory for all its steps at once: the arm must move exactly (bit for bit)
+    as with the law applied step by step, also when something else steps the physics in between."""
+    move = np.array([-0.8, 0.3, -0.4, 0.2, 0.5, 0.6])
+    with SimController(sim=SimCell.build(["valve"], seed=3)) as c:
+        t0 = float(c.sim.data.time)
+        traj = c.move_joints(c.read_joints() + move).trajectory
+        for seconds in (0.013, 0.15, 0.002, 0.2):  # uneven chunks, as the cell's waits ask for
+            c.advance(seconds)
+        c.sim.step(3)  # stepped outside the controller: the backend samples from the time it finds
+        c.advance(0.1)
+        batched_qpos, steps = c.sim.data.qpos.copy(), round((c.sim.data.time - t0) / c.sim.model.opt.timestep)
+    assert 0.4 < c.sim.data.time - t0 < traj.duration  # still under way: every step followed the trajectory
+    reference = SimCell.build(["valve"], seed=3)
+    r_t0 = float(reference.data.time)
+    assert r_t0 == t0
+    integral = _follow_step_by_step(reference, traj, r_t0, steps - 53, np.zeros(6))
+    # the 3 outside steps hold the last command, then the law goes on
+    reference.step(3)
+    _follow_step_by_step(reference, traj, r_t0, 50, integral)
+    np.testing.assert_array_equal(batched_qpos, reference.data.qpos)
+
+
 def test_real_time_mode_never_runs_ahead_of_the_wall_clock() -> None:
     with SimController(realtime=True) as c:
         q0 = c.read_joints()

@@ -166,6 +166,23 @@ def test_cartesian_line_out_of_reach_raises(ik: ArmIK) -> None:
         plan_cartesian_line(ik, T0, top_down_pose([1.60, 0.0, 0.10]), q0, LIMITS.qd_max, LIMITS.qdd_max)
 
 
+def test_sampling_many_times_at_once_gives_the_samples_one_by_one_exactly() -> None:
+    traj = plan_joint_move(
+        READY_QPOS, READY_QPOS + np.array([0.9, -0.4, 0.6, 0.0, -0.3, 1.2]), LIMITS.qd_max, LIMITS.qdd_max
+    )
+    rng = np.random.default_rng(0)
+    ts = np.concatenate([[-0.5, 0.0], rng.uniform(0, traj.duration, 200), traj.times[::7], [traj.duration, 99.0]])
+    q, qd, qdd = traj.sample_many(ts)
+    for i, t in enumerate(ts):
+        for many, one in zip((q[i], qd[i], qdd[i]), traj.sample(t), strict=True):
+            np.testing.assert_array_equal(many, one)
+    assert q.shape == qd.shape == qdd.shape == (len(ts), 6)
+    held = JointTrajectory(np.zeros(1), READY_QPOS[None], np.ones((1, 6)), np.ones((1, 6)))
+    for t, row in zip([-1.0, 0.0, 2.0], zip(*held.sample_many([-1.0, 0.0, 2.0]), strict=True), strict=True):
+        for many, one in zip(row, held.sample(t), strict=True):
+            np.testing.assert_array_equal(many, one)
+
+
 def test_segments_concatenate_only_where_they_join() -> None:
     a = plan_joint_move(np.zeros(6), np.full(6, 0.3), LIMITS.qd_max, LIMITS.qdd_max)
     b = plan_joint_move(np.full(6, 0.3), np.zeros(6), LIMITS.qd_max, LIMITS.qdd_max)

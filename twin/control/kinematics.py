@@ -43,4 +43,15 @@ def tcp_pose(q: npt.ArrayLike) -> np.ndarray:
 def tcp_positions(qs: npt.ArrayLike) -> np.ndarray:
     """TCP positions (N, 3) [m] for joint configurations ``qs`` (N, 6) [rad]."""
     qs = np.asarray(qs, dtype=float).reshape(-1, 6)
-    return np.array([tcp_pose(q)[:3, 3] for q in qs])
+    n = len(qs)
+    T = np.broadcast_to(np.eye(4), (n, 4, 4))
+    for j in range(6):  # flange_pose's chain of DH transforms, all configurations at once
+        ct, st = np.cos(qs[:, j]), np.sin(qs[:, j])
+        ca, sa, a, d = np.cos(UR5E_ALPHA[j]), np.sin(UR5E_ALPHA[j]), UR5E_A[j], UR5E_D[j]
+        A = np.zeros((n, 4, 4))
+        A[:, 0] = np.stack([ct, -st * ca, st * sa, a * ct], axis=1)
+        A[:, 1] = np.stack([st, ct * ca, -ct * sa, a * st], axis=1)
+        A[:, 2] = (0.0, sa, ca, d)
+        A[:, 3, 3] = 1.0
+        T = T @ A
+    return (T @ T_FLANGE_TCP)[:, :3, 3]

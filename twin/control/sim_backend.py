@@ -35,7 +35,7 @@ from twin.control.safety import MotionLimits
 from twin.control.trajectory import JointTrajectory, stop_profile
 from twin.errors import ConfigError, MotionError, NotConnectedError
 from twin.sim.cell import SimCell
-from twin.sim.servo import ArmServos
+from twin.sim.servo import ArmServos, index_or_slice
 
 #: Integral time [s] of the servo's I term (PID with Ki = kp / INTEGRAL_TIME; stable for
 #: INTEGRAL_TIME > M / kv, a few milliseconds here) and its anti-windup clamp [rad].
@@ -47,6 +47,20 @@ MAX_REALTIME_LAG = 0.02
 HOLD_CHUNK = 5
 #: Physics time between the checks of wait_until_reached when no trajectory runs [s].
 CHECK_PERIOD = 0.01
+
+
+@dataclass
+class _Setpoints:
+    """A running trajectory sampled at the simulated times ``t`` (M,) [s since its start] before each of the
+    physics steps to its end: positions (M, 6) [rad], servo lead and damping terms
+    (twin.sim.servo.ArmServos.velocity_terms), accelerations (M, 6) [rad/s^2]; ``next``: the next step's row."""
+
+    t: np.ndarray
+    q: np.ndarray
+    lead_qd: np.ndarray
+    damping_qd: np.ndarray
+    qdd: np.ndarray
+    next: int = 0
 
 
 @dataclass(frozen=True)
@@ -130,6 +144,7 @@ class SimController(Controller):
         self.sleep = bool(sleep)
         self._saved_enableflags: int | None = None
         self._traj: JointTrajectory | None = None
+        self._setpoints: _Setpoints | None = None
         self._t0 = 0.0
         self._hold = np.zeros(6)
         self._lock = threading.RLock()
@@ -154,11 +169,13 @@ class SimController(Controller):
         if sim.grip_actuator_id < 0:
             raise MotionError("the cell has no gripper actuator; build it with the gripper attached")
         self._servos = ArmServos(sim)
+        self._joints = index_or_slice(sim.arm_qpos_adr)
+        self._actuators = index_or_slice(sim.arm_actuator_ids)
         # Hold where the arm is.
         self._hold = sim.arm_qpos
         self._integral = np.zeros(6)
         sim.data.ctrl[sim.arm_actuator_ids] = self._hold
-        self._traj = None
+        self._traj = self._setpoints = None
         self._log.clear()
         if self.sleep:
             self._saved_enableflags = int(m.opt.enableflags)
@@ -207,7 +224,7 @@ class SimController(Controller):
 
     def _execute(self, trajectory: JointTrajectory) -> None:
         with self._lock:
-            self._traj = trajectory
+            self._traj, self._setpoints = trajectory, None
             self._t0 = float(self._sim.data.time)
 
     def _stop(self) -> None:
@@ -216,6 +233,7 @@ class SimController(Controller):
                 return
             q, qd, _ = self._traj.sample(self._sim.data.time - self._t0)
             self._traj = stop_profile(q, qd, self.limits.qdd_max, dt=self.limits.command_period)
+            self._setpoints = None
             self._t0 = float(self._sim.data.time)
 
     def _set_gripper(self, opening: float, force: float) -> None:
@@ -223,24 +241,6 @@ class SimController(Controller):
             self._servos.command_gripper(opening, force)
 
     # ---- physics ------------------------------------------------------------------------------
-
-    def _servo_command(self) -> None:
-        """Set the arm servo commands for the current simulated time (before a physics step)."""
-        sim = self._sim
-        t = sim.data.time - self._t0
-        traj = self._traj
-        assert traj is not None
-        if t >= traj.duration:
-            self._hold = traj.end.copy()
-            self._traj = None
-            sim.data.ctrl[sim.arm_actuator_ids] = self._hold + self._integral
-            return
-        q, qd, qdd = traj.sample(t)
-        self._integrate(q, sim.model.opt.timestep)
-        ctrl = q + self._integral
-        if self.feedforward:
-            ctrl = self._servos.command(ctrl, qd, qdd)
-        sim.data.ctrl[sim.arm_actuator_ids] = ctrl
 
     def _integrate(self, q_desired: np.ndarray, duration: float) -> None:
         """Advance the servo's integral term over ``duration`` [s] of error ``q_desired - q``."""
@@ -258,19 +258,76 @@ class SimController(Controller):
             self._servos.advance_gripper(k * dt)
             sim.step(k)
             n -= k
-        for _ in range(n):
-            self._servos.advance_gripper(dt)
-            if self._traj is None:
-                self._integrate(self._hold, dt)
-                sim.data.ctrl[sim.arm_actuator_ids] = self._hold + self._integral
-                sim.step(1)
+        while n > 0:
+            if self._traj is not None:
+                n -= self._follow(n)
                 continue
-            traj = self._traj
-            self._servo_command()
+            self._servos.advance_gripper(dt)
+            self._integrate(self._hold, dt)
+            sim.data.ctrl[sim.arm_actuator_ids] = self._hold + self._integral
             sim.step(1)
-            if self.record:  # the plan at the time the measurement is taken: after the step
-                t = float(sim.data.time)
-                self._log.append((t, traj.sample(t - self._t0)[0], sim.arm_qpos))
+            n -= 1
+
+    def _follow(self, n: int) -> int:
+        """Up to ``n`` physics steps along the running trajectory, each one commanded with the trajectory's
+        sample at the simulated time before it; returns the steps taken. The step on which the trajectory
+        has ended commands its end pose, and the arm holds from then on.
+
+        The samples of every step to the trajectory's end and their velocity terms are computed once
+        (:meth:`_plan_setpoints`); only what depends on the state (the integral term, the mass matrix and the
+        bias forces) is computed step by step.
+        """
+        sim, traj = self._sim, self._traj
+        assert traj is not None
+        d, dt, servos = sim.data, sim.model.opt.timestep, self._servos
+        now = float(d.time) - self._t0
+        plan = self._setpoints
+        if plan is None or plan.next >= len(plan.t) or plan.t[plan.next] != now:
+            plan = self._setpoints = self._plan_setpoints(traj)  # new, or the physics was stepped elsewhere
+        k0 = plan.next
+        running = min(n, len(plan.t) - k0)  # steps before the end (t < duration)
+        qpos, ctrl = d.qpos, d.ctrl
+        joints, actuators = self._joints, self._actuators
+        if running == 0:  # the trajectory has ended: hold its end
+            self._hold = traj.end.copy()
+            self._traj = self._setpoints = None
+            servos.advance_gripper(dt)
+            ctrl[actuators] = self._hold + self._integral
+            sim.step(1)
+            self._log_step(traj)
+            return 1
+        q, lead_qd, damping_qd, qdd = plan.q, plan.lead_qd, plan.damping_qd, plan.qdd
+        gain = dt / INTEGRAL_TIME
+        integral = self._integral
+        for k in range(k0, k0 + running):
+            servos.advance_gripper(dt)
+            integral = np.minimum(np.maximum(integral + (q[k] - qpos[joints]) * gain, -INTEGRAL_LIMIT), INTEGRAL_LIMIT)
+            command = q[k] + integral
+            if self.feedforward:
+                command = servos.command_from_terms(command, lead_qd[k], damping_qd[k], qdd[k])
+            ctrl[actuators] = command
+            sim.step(1)
+            self._log_step(traj)
+        self._integral = integral
+        plan.next = k0 + running
+        return running
+
+    def _plan_setpoints(self, traj: JointTrajectory) -> _Setpoints:
+        """The samples of ``traj`` at the simulated time before each physics step from now to its end."""
+        d, dt = self._sim.data, self._sim.model.opt.timestep
+        steps = int(np.ceil((traj.duration - (float(d.time) - self._t0)) / dt)) + 1
+        # the simulated times, accumulated as mj_step does it (the same floats as stepping gives)
+        t = np.add.accumulate(np.concatenate([[float(d.time)], np.full(max(steps, 1) - 1, dt)])) - self._t0
+        t = t[: int(np.searchsorted(t, traj.duration))]
+        q, qd, qdd = traj.sample_many(t)
+        lead_qd, damping_qd = self._servos.velocity_terms(qd)
+        return _Setpoints(t, q, lead_qd, damping_qd, qdd)
+
+    def _log_step(self, traj: JointTrajectory) -> None:
+        """Record the step just taken (``record``): the plan at the time the measurement is taken, after the step."""
+        if self.record:
+            t = float(self._sim.data.time)
+            self._log.append((t, traj.sample(t - self._t0)[0], self._sim.arm_qpos))
 
     def _steps(self, seconds: float) -> int:
         return max(1, round(seconds / self._sim.model.opt.timestep))

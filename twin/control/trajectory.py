@@ -86,6 +86,25 @@ class JointTrajectory:
         lerp = lambda a: (1 - w) * a[i] + w * a[i + 1]  # noqa: E731
         return lerp(self.positions), lerp(self.velocities), lerp(self.accelerations)
 
+    def sample_many(self, ts: npt.ArrayLike) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`sample` at each of the times ``ts`` (M,) [s] at once: positions, velocities and
+        accelerations (M, 6), the same numbers :meth:`sample` gives one by one (bit for bit)."""
+        ts = np.asarray(ts, dtype=float).reshape(-1)
+        times = self.times
+        if len(times) == 1:
+            i, w = np.zeros(len(ts), dtype=int), np.zeros(len(ts))
+            lerp = lambda a: a[i]  # noqa: E731
+        else:
+            i = np.clip(np.searchsorted(times, ts) - 1, 0, len(times) - 2)
+            w = ((ts - times[i]) / (times[i + 1] - times[i]))[:, None]
+            lerp = lambda a: (1 - w) * a[i] + w * a[i + 1]  # noqa: E731
+        q, qd, qdd = lerp(self.positions), lerp(self.velocities), lerp(self.accelerations)
+        after = ts >= times[-1]
+        q[after], qd[after], qdd[after] = self.positions[-1], 0.0, 0.0
+        before = ts <= times[0]  # checked first by sample: it wins at a single sample's time
+        q[before], qd[before], qdd[before] = self.positions[0], self.velocities[0], self.accelerations[0]
+        return q, qd, qdd
+
     def time_scaled(self, factor: float) -> JointTrajectory:
         """The same path ``factor`` (>= 1) times slower: velocities / factor, accelerations / factor^2."""
         return JointTrajectory(

@@ -42,6 +42,15 @@ GRIPPER_SPEED = 0.15
 FINGER_JOINTS: tuple[str, ...] = ("gripper/left_finger_joint", "gripper/right_finger_joint")
 
 
+def index_or_slice(index: np.ndarray) -> np.ndarray | slice:
+    """``index`` as the slice it is when its entries are consecutive and increasing, else unchanged: the
+    same elements, read as a view instead of a copy (the servo loop indexes a few arrays every 2 ms step)."""
+    index = np.asarray(index, dtype=int)
+    if len(index) and (np.diff(index) == 1).all():
+        return slice(int(index[0]), int(index[-1]) + 1)
+    return index
+
+
 class ArmServos:
     """The servo model of a cell's arm and gripper: feed-forward commands, rest test, finger opening.
 
@@ -77,6 +86,8 @@ class ArmServos:
         self.gripper_busy_until = 0.0
         #: Where the grip servo's setpoint is going [m of tendon] (None: it is there).
         self._grip_goal: float | None = None
+        #: The arm's DOF addresses, as a slice where they are consecutive (a view, cheaper per step).
+        self._dofs = index_or_slice(sim.arm_dof_adr)
         self._mulM_in = np.zeros(m.nv)
         self._mulM_out = np.zeros(m.nv)
 
@@ -86,13 +97,26 @@ class ArmServos:
         ``q + (kv/kp) qd + (M qdd + b qd + bias - gravcomp) / kp``, with M and the bias forces of the last
         forward pass (the state before the coming step).
         """
+        lead_qd, damping_qd = self.velocity_terms(qd)
+        return self.command_from_terms(q, lead_qd, damping_qd, qdd)
+
+    def velocity_terms(self, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The state-independent parts of :meth:`command` for velocities ``qd`` (6,) or (N, 6) [rad/s]:
+        the servo lead ``(kv/kp) qd`` [rad] and the damping torque ``b qd`` [N m] (a trajectory's whole
+        run of setpoints at once)."""
+        return self.lead * qd, self.damping * qd
+
+    def command_from_terms(
+        self, q: np.ndarray, lead_qd: np.ndarray, damping_qd: np.ndarray, qdd: np.ndarray
+    ) -> np.ndarray:
+        """:meth:`command` from its :meth:`velocity_terms`, computed beforehand (the same numbers)."""
         sim = self.sim
-        d, dofs = sim.data, sim.arm_dof_adr
+        d, dofs = sim.data, self._dofs
         self._mulM_in[dofs] = qdd
         mujoco.mj_mulM(sim.model, d, self._mulM_out, self._mulM_in)
         bias = d.qfrc_bias[dofs] - d.qfrc_gravcomp[dofs]
-        tau = self._mulM_out[dofs] + self.damping * qd + bias
-        return q + self.lead * qd + tau / self.kp
+        tau = self._mulM_out[dofs] + damping_qd + bias
+        return q + lead_qd + tau / self.kp
 
     def at_rest(self) -> bool:
         """Every arm joint slower than REST_JOINT_SPEED and every finger slower than REST_FINGER_SPEED, and
