@@ -1,8 +1,10 @@
 """The paper's detector ablation and the CPU inference paths, measured on this machine.
 
-Part ``ablation``: baseline YOLOv5s, +CBAM, +EIoU, +CBAM+EIoU (YOLOv5s-I) trained with the same recipe (that of
-``twin train --preset cpu``, which made the shipped model), seed and data on a budget set by flags (2 CPU cores
-cannot train the paper's 300 epochs at 640), then evaluated on the test split: P, R, mAP@0.5, mAP@0.5:0.95 with
+Part ``ablation``: baseline YOLOv5s, +CBAM, +EIoU, +CBAM+EIoU (YOLOv5s-I) trained from scratch with the same
+recipe (``--recipe cpu``: that of ``twin train --preset cpu``, 256 px letterboxed; ``--recipe native``: that of
+``--preset native``, 320 px windows of 640 px images, evaluated at 640, the shipped model's), seed and data on a
+budget set by flags (2 CPU cores cannot train the paper's 300 epochs at 640), then evaluated on the test split
+at the recipe's inference size: P, R, mAP@0.5, mAP@0.5:0.95 with
 its bootstrap spread over the test images, COCO small-object AP, params, GFLOPs (640), eager FPS (640, batch 1,
 with pre/post-processing, timed round-robin after all training) and training time. A difference to the baseline
 within twice the standard deviation of the paired bootstrap difference (same images, same resamplings) is
@@ -27,7 +29,7 @@ Part ``curve``: the learning curve of a long run that continues across sessions 
 cumulative training hours and validation P / mAP@0.5 / mAP@0.5:0.95; one RESULTS.md row per continuation.
 
 Run: ``python benchmarks/bench_detector.py --data runs/data/data.yaml [--part ablation|fps|train|curve|both]
-[--train-images 500 --epochs 12 --imgsz 256] [--out runs/ablation] [--no-record]``
+[--recipe cpu|native] [--train-images 500 --epochs 12 --imgsz 256] [--out runs/ablation] [--no-record]``
 """
 
 from __future__ import annotations
@@ -86,13 +88,16 @@ def run_ablation(args) -> dict:
     from twin.detect.presets import preset
 
     spec = load_data_yaml(args.data)
-    test = DetectionDataset(spec, "test", args.imgsz, limit=args.test_images)
+    recipe = preset(args.recipe)  # a training preset's recipe, on the budget set by the flags
+    imgsz = args.imgsz or recipe["imgsz"]
+    # evaluated at the size the recipe infers at: the full 640 px frame for windows of 640 px images
+    eval_size = recipe.get("load_size") or imgsz
+    test = DetectionDataset(spec, "test", eval_size, limit=args.test_images)
     fps_images = [read_image(p) for p in test.paths[:10]]
     rows, detectors = {}, {}
     root = Path(args.out or tempfile.mkdtemp(prefix="bench_detector_"))
-    recipe = preset("cpu")  # the recipe of the shipped model, on the budget set by the flags
     recipe.update(
-        imgsz=args.imgsz,
+        imgsz=imgsz,
         epochs=args.epochs,
         limit_train=args.train_images,
         limit_val=args.val_images,
@@ -145,11 +150,12 @@ def run_ablation(args) -> dict:
         "budget": {
             "train_images": args.train_images,
             "epochs": args.epochs,
-            "imgsz": args.imgsz,
+            "imgsz": imgsz,
+            "eval_imgsz": eval_size,
             "seed": args.seed,
             "test_images": len(test),
             "bf16": args.bf16,
-            "recipe": "twin train --preset cpu with the budget above",
+            "recipe": f"twin train --preset {args.recipe} with the budget above, from scratch",
             "noise_rule": "a difference to the baseline within 2 x the std of the paired bootstrap difference "
             "(same test images, same resamplings) is called noise",
         },
@@ -375,7 +381,14 @@ def main() -> None:
     p.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
     p.add_argument("--train-images", type=int, default=500, help="training budget: images per epoch")
     p.add_argument("--epochs", type=int, default=12, help="training budget: epochs")
-    p.add_argument("--imgsz", type=int, default=256, help="training / evaluation size for the ablation [px]")
+    p.add_argument(
+        "--recipe",
+        choices=("cpu", "native"),
+        default="cpu",
+        help="the ablation's training preset: cpu (256 px letterboxed) or native (320 px windows of 640 px "
+        "images, evaluated at 640)",
+    )
+    p.add_argument("--imgsz", type=int, help="training size for the ablation [px] (default: the recipe's)")
     p.add_argument("--val-images", type=int, default=100)
     p.add_argument("--test-images", type=int, default=300)
     p.add_argument("--bootstrap", type=int, default=200, help="resamplings of the test images for the mAP spread")
@@ -449,7 +462,8 @@ def main() -> None:
             for k, v in res["variants"].items()
         )
         summary = (
-            f"ablation, budget {b['train_images']} imgs x {b['epochs']} ep at {b['imgsz']} px, seed {b['seed']}, "
+            f"ablation, --preset {args.recipe} recipe, budget {b['train_images']} imgs x {b['epochs']} ep at "
+            f"{b['imgsz']} px (evaluated at {b['eval_imgsz']}), seed {b['seed']}, "
             f"{b['test_images']} test imgs: {cells}"
         )
         if args.no_record:
