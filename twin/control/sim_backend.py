@@ -11,7 +11,7 @@ plan. Gravity of the arm and gripper is compensated in the model; a held part is
 adds the integral term of a cabinet's PID servo (time ``INTEGRAL_TIME``, clamped to ``INTEGRAL_LIMIT``)
 on top of the command, which removes the payload sag. A trajectory's samples at the step times and their
 velocity terms are computed once for all its steps; only the state-dependent terms are computed per step
-(the same numbers as step by step, at about a third of the Python time).
+(the same numbers as step by step, in about half the Python time).
 
 The gripper is a force-limited position servo on the sum of both finger slides: the squeeze force is
 set per command through ``model.actuator_forcerange``, contacts with parts are physical.
