@@ -12,10 +12,10 @@ called noise. Runs already finished in ``--out`` are scored again, not retrained
 
 Part ``fps``: one checkpoint (default the shipped YOLOv5s-I) on the 640x480 test images, batch 1 including
 pre- and post-processing: eager fp32, BN-fused + channels-last, ONNX Runtime fp32, ONNX Runtime int8 (static,
-convs only, calibrated on 64 training images), BN-fused + bf16 autocast, at 640 and at the checkpoint's own size;
-the paths are timed round-robin (a shared machine's load hits all alike), medians and ratios to eager within the
-same run, and each path's mAP on a test subset at the checkpoint's size (where its accuracy is meaningful) to
-show what a faster path loses.
+convs only, calibrated on 64 training images), BN-fused + bf16 autocast (only on a CPU with native bf16), at 640
+and at the checkpoint's own size; the paths are timed round-robin (a shared machine's load hits all alike),
+medians and ratios to eager within the same run, and each path's mAP on a test subset at the checkpoint's size
+(where its accuracy is meaningful) to show what a faster path loses.
 
 Part ``train``: training throughput of YOLOv5s-I on this machine's cores, one step profiled phase by phase
 (data loading + augmentation + collate, forward, loss with target assignment, backward, optimiser, EMA) at
@@ -178,6 +178,7 @@ def _interleaved_seconds(detectors: dict, images: list, repeats: int) -> dict[st
 
 
 def run_fps(args) -> dict:
+    from twin.detect.device import cpu_has_native_bf16
     from twin.detect.export import OnnxDetector, calibration_subset, export_onnx, quantize_onnx
     from twin.detect.infer import Detector
 
@@ -193,18 +194,23 @@ def run_fps(args) -> dict:
     train_images = spec.images("train")
     quantize_onnx(onnx_path, int8_path, calibration_subset(train_images, 64), imgsz=native)
 
+    # bf16 only where the CPU computes it natively: emulated, it is ~10x slower and the run takes hours
+    bf16 = cpu_has_native_bf16()
+
     def make(size: int) -> dict:
-        return {
+        paths = {
             "eager_fp32": Detector(load_model(weights)[0], model_cfg.names, size, fuse=False),
             "fused_channels_last": Detector(load_model(weights)[0], model_cfg.names, size, channels_last=True),
             "onnxruntime": OnnxDetector(onnx_path, imgsz=size),
             "onnxruntime_int8": OnnxDetector(int8_path, imgsz=size),
-            "fused_bf16": Detector(load_model(weights)[0], model_cfg.names, size, bf16=True),
         }
+        if bf16:
+            paths["fused_bf16"] = Detector(load_model(weights)[0], model_cfg.names, size, bf16=True)
+        return paths
 
-    at640 = _interleaved_seconds(make(640), images, args.fps_repeats)
     native_dets = make(native)
     at_native = _interleaved_seconds(native_dets, images, args.fps_repeats)
+    at640 = at_native if native == 640 else _interleaved_seconds(make(640), images, args.fps_repeats)
     out = {}
     for name in at640:
         m = _map_of(native_dets[name], test, spec.names) if args.map_images else None
@@ -223,6 +229,7 @@ def run_fps(args) -> dict:
         "image": "640x480 test images, letterboxed to 640x480 (640) or the native size",
         "map_images": args.map_images,
         "repeats": args.fps_repeats,
+        "cpu_native_bf16": bf16,
         "paths": out,
     }
 
@@ -481,7 +488,9 @@ def main() -> None:
         )
         summary = (
             f"{res['model']} batch 1 incl. pre/post, {threads} threads, interleaved medians of "
-            f"{res['repeats']}, mAP on {res['map_images']} test imgs: {cells}"
+            f"{res['repeats']}, mAP on {res['map_images']} test imgs"
+            + ("" if res["cpu_native_bf16"] else " (no bf16 path: this CPU has no native bf16)")
+            + f": {cells}"
         )
         if args.no_record:
             print(json.dumps(res, indent=2))
