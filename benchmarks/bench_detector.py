@@ -12,7 +12,8 @@ called noise. Runs already finished in ``--out`` are scored again, not retrained
 
 Part ``fps``: one checkpoint (default the shipped YOLOv5s-I) on the 640x480 test images, batch 1 including
 pre- and post-processing: eager fp32, BN-fused + channels-last, ONNX Runtime fp32, ONNX Runtime int8 (static,
-convs only, calibrated on 64 training images), BN-fused + bf16 autocast (only on a CPU with native bf16), at 640
+convs only, calibrated on 64 training images), the same two ONNX files on OpenVINO, BN-fused + bf16 autocast
+(only on a CPU with native bf16), at 640
 and at the checkpoint's own size; the paths are timed round-robin (a shared machine's load hits all alike),
 medians and ratios to eager within the same run, and each path's mAP on a test subset at the checkpoint's size
 (where its accuracy is meaningful) to show what a faster path loses.
@@ -181,6 +182,7 @@ def run_fps(args) -> dict:
     from twin.detect.device import cpu_has_native_bf16
     from twin.detect.export import OnnxDetector, calibration_subset, export_onnx, quantize_onnx
     from twin.detect.infer import Detector
+    from twin.detect.openvino_runtime import OpenVinoDetector
 
     spec = load_data_yaml(args.data)
     weights = Path(args.weights)
@@ -203,6 +205,9 @@ def run_fps(args) -> dict:
             "fused_channels_last": Detector(load_model(weights)[0], model_cfg.names, size, channels_last=True),
             "onnxruntime": OnnxDetector(onnx_path, imgsz=size),
             "onnxruntime_int8": OnnxDetector(int8_path, imgsz=size),
+            # the same two files on OpenVINO: its int8 kernels pay off on CPUs without VNNI, ONNX Runtime's not
+            "openvino": OpenVinoDetector(onnx_path, imgsz=size),
+            "openvino_int8": OpenVinoDetector(int8_path, imgsz=size),
         }
         if bf16:
             paths["fused_bf16"] = Detector(load_model(weights)[0], model_cfg.names, size, bf16=True)

@@ -254,6 +254,7 @@ def test_int8_onnx_keeps_the_shipped_detectors_detections(tmp_path: Path) -> Non
     from twin.data.generate import generate_dataset
     from twin.detect import SHIPPED_WEIGHTS
     from twin.detect.export import quantize_onnx
+    from twin.detect.openvino_runtime import OpenVinoDetector
 
     data = tmp_path / "cell"
     generate_dataset(data, DatasetConfig(num=8, seed=11), workers=1, progress=False)
@@ -263,21 +264,23 @@ def test_int8_onnx_keeps_the_shipped_detectors_detections(tmp_path: Path) -> Non
     # size, where int8 moves boxes of the 2026-12-24 weights by up to 20 px (at 640 by less than 8)
     size = read_checkpoint(SHIPPED_WEIGHTS)["model_config"]["imgsz"]
     fp32 = OnnxDetector(export_onnx(SHIPPED_WEIGHTS, tmp_path / "s.onnx", imgsz=size), imgsz=size)
-    int8 = OnnxDetector(quantize_onnx(tmp_path / "s.onnx", tmp_path / "s8.onnx", images[:4], imgsz=size), imgsz=size)
-    found = 0
-    for p in images:
-        a, b = fp32.detect(p), int8.detect(p)
-        for d in a:  # every float detection >= 0.5 has an int8 twin of its class
-            if d.score < 0.5:
-                continue
-            twins = [e for e in b if e.class_id == d.class_id and np.abs(np.subtract(e.box, d.box)).max() < 8.0]
-            assert twins, f"{p.name}: int8 lost {d}"
-            found += 1
-    assert found >= len(images)
+    quantize_onnx(tmp_path / "s.onnx", tmp_path / "s8.onnx", images[:4], imgsz=size)
     dataset = DetectionDataset(spec, "train", size)
     m32 = evaluate(fp32.raw_output, dataset, fp32.names).map50
-    m8 = evaluate(int8.raw_output, dataset, int8.names).map50
-    assert m32 > 0.5 and m8 > m32 - 0.05
+    assert m32 > 0.5
+    # the int8 file on both runtimes: OpenVINO runs it with its own int8 kernels
+    for int8 in (OnnxDetector(tmp_path / "s8.onnx", imgsz=size), OpenVinoDetector(tmp_path / "s8.onnx", imgsz=size)):
+        found = 0
+        for p in images:
+            a, b = fp32.detect(p), int8.detect(p)
+            for d in a:  # every float detection >= 0.5 has an int8 twin of its class
+                if d.score < 0.5:
+                    continue
+                twins = [e for e in b if e.class_id == d.class_id and np.abs(np.subtract(e.box, d.box)).max() < 8.0]
+                assert twins, f"{p.name}: int8 on {type(int8).__name__} lost {d}"
+                found += 1
+        assert found >= len(images)
+        assert evaluate(int8.raw_output, dataset, int8.names).map50 > m32 - 0.05
 
 
 def test_cli_detect_eval_export(overfit: dict, shapes: Path, tmp_path: Path, capsys) -> None:
@@ -336,6 +339,16 @@ def test_cli_detect_eval_export(overfit: dict, shapes: Path, tmp_path: Path, cap
     # the CLI path; how much mAP int8 keeps is tested on the shipped detector (the toy model's int8 mAP depends on
     # the CPU: test_int8_onnx_keeps_the_shipped_detectors_detections)
     assert rc == 0 and ev8["model"].endswith(" int8") and ev8["images"] == ev["images"] and ev8["map50"] > 0.3
+    # the same file on OpenVINO, and the checkpoint's own export on it
+    args = ["eval", "--data", str(shapes), "--split", "val", "--fps-images", "0", "--runtime", "openvino", "--json"]
+    assert main([*args[:1], "--onnx", str(int8), *args[1:], str(tmp_path / "ov8.json")]) == 0
+    ov8 = json.loads((tmp_path / "ov8.json").read_text())
+    assert ov8["model"] == ev8["model"] and ov8["images"] == ev["images"] and ov8["map50"] > 0.3
+    assert main([*args[:1], "--weights", overfit["best"], *args[1:], str(tmp_path / "ov.json")]) == 0
+    assert json.loads((tmp_path / "ov.json").read_text())["map50"] == pytest.approx(ev["map50"], abs=0.01)
+    rc = main(["detect", str(image), "--weights", overfit["best"], "--runtime", "openvino", "--json", str(summary)])
+    doc = json.loads(summary.read_text())
+    assert rc == 0 and doc["backend"] == "openvino" and len(doc["images"][0]["detections"]) == len(dets)
     capsys.readouterr()
 
 

@@ -224,5 +224,46 @@ def test_the_onnx_runtime_of_a_checkpoint_is_exported_once_and_detects_as_torch_
     on_ort = load_detector(checkpoint, runtime="onnxruntime", threads=1)
     assert isinstance(on_ort, OnnxDetector)
     _assert_same(_detections(on_ort.detect(image)), _detections(load_detector(checkpoint).detect(image)), 1e-4, 1e-2)
-    with pytest.raises(ConfigError, match="unknown detector runtime 'tensorrt'; choose one of: onnxruntime, torch"):
+    message = "unknown detector runtime 'tensorrt'; choose one of: onnxruntime, openvino, torch"
+    with pytest.raises(ConfigError, match=message):
         load_detector(checkpoint, runtime="tensorrt")
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_openvino_detects_what_onnx_runtime_detects(exports: dict[str, Path], layout: str) -> None:
+    """The same file on OpenVINO: same names, layout and detections, also for a second input shape (compiled
+    once per shape) and a batch."""
+    from twin.detect.openvino_runtime import OpenVinoDetector
+
+    ort, ov = OnnxDetector(exports[layout]), OpenVinoDetector(exports[layout])
+    assert (ov.names, ov.imgsz, ov.layout, ov.label, ov.quantized) == (ort.names, IMGSZ, layout, ort.label, False)
+    image = cv2.cvtColor(cv2.imread(str(exports["image"])), cv2.COLOR_BGR2RGB)
+    x, _ = ort.preprocess([image])
+    np.testing.assert_allclose(ov.forward(x).numpy(), ort.forward(x).numpy(), atol=2e-3)  # px and [0, 1]
+    strip = np.ascontiguousarray(image[:48])
+    for im in (image, strip, image):  # 128x96 letterboxes to 96x96, 128x48 to 96x64 (rect): two compiled shapes
+        found = ov.detect(im)
+        assert len(found) > 5
+        _assert_same(_detections(found), _detections(ort.detect(im)), 1e-4, 1e-2)
+    assert sorted(ov._requests) == [(1, 3, 64, 96), (1, 3, 96, 96)]
+    both = ov.detect([image, image])
+    assert len(both) == 2 and _detections(both[1]) == _detections(ov.detect(image))
+
+
+def test_openvino_reads_int8_exports_and_says_what_is_wrong(exports: dict[str, Path], tmp_path: Path) -> None:
+    from twin.detect.infer import load_detector, open_onnx
+    from twin.detect.openvino_runtime import OpenVinoDetector
+    from twin.errors import CheckpointError
+
+    image = cv2.cvtColor(cv2.imread(str(exports["image"])), cv2.COLOR_BGR2RGB)
+    int8 = quantize_onnx(exports["yolov5"], tmp_path / "int8.onnx", [image, image[:, ::-1].copy()])
+    detector = load_detector(onnx=int8, runtime="openvino", threads=1)
+    assert isinstance(detector, OpenVinoDetector) and detector.quantized and detector.label == "YOLOv5n-CBAM int8"
+    assert detector.detect(image)
+    with pytest.raises(CheckpointError, match="ONNX model not found"):
+        OpenVinoDetector(tmp_path / "missing.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(CheckpointError, match="is not a loadable ONNX model"):
+        OpenVinoDetector(tmp_path / "junk.onnx")
+    with pytest.raises(ConfigError, match="an ONNX model runs on one of: onnxruntime, openvino; got 'torch'"):
+        open_onnx(int8, runtime="torch")

@@ -12,6 +12,7 @@ from typing import Any
 from twin.cli.args import add_progress_flag, fraction, int_at_least, random_seed, show_progress
 from twin.detect import SHIPPED_WEIGHTS
 from twin.detect.config import LAYOUTS as ONNX_LAYOUTS
+from twin.detect.config import RUNTIMES
 from twin.errors import ConfigError
 
 _positive = int_at_least(1)
@@ -19,6 +20,17 @@ _positive = int_at_least(1)
 
 def _weights_help() -> str:
     return f"detector checkpoint (default: the shipped YOLOv5s-I, {SHIPPED_WEIGHTS.name})"
+
+
+def add_runtime_flag(p: argparse.ArgumentParser) -> None:
+    """``--runtime``: what runs the detector (twin.detect.config.RUNTIMES)."""
+    p.add_argument(
+        "--runtime",
+        choices=RUNTIMES,
+        default="torch",
+        help="what runs the detector: torch (default; an --onnx model then runs on onnxruntime), onnxruntime or "
+        "openvino (the --onnx model, else the checkpoint's ONNX export, cached)",
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -101,6 +113,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", type=Path, required=True, help="data.yaml")
     p.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help=_weights_help())
     p.add_argument("--onnx", type=Path, help="evaluate this ONNX model (twin export, fp32 or --int8) instead")
+    add_runtime_flag(p)
     p.add_argument("--split", default="test", choices=("train", "val", "test"), help="split (default test)")
     p.add_argument("--imgsz", type=_positive, help="letterbox size in px (default: the checkpoint's)")
     p.add_argument("--batch", type=_positive, default=8, help="batch size for the metrics pass (default 8)")
@@ -120,7 +133,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("images", nargs="+", type=Path, help="image files (PNG/JPEG)")
     p.add_argument("--weights", type=Path, default=SHIPPED_WEIGHTS, help=_weights_help())
-    p.add_argument("--onnx", type=Path, help="run this ONNX model with ONNX Runtime instead of --weights")
+    p.add_argument("--onnx", type=Path, help="run this ONNX model (on ONNX Runtime or --runtime openvino)")
+    add_runtime_flag(p)
     p.add_argument("--conf", type=fraction, default=0.25, help="score threshold (default 0.25)")
     p.add_argument("--iou", type=fraction, default=0.45, help="NMS IoU (default 0.45)")
     p.add_argument("--imgsz", type=_positive, help="letterbox size in px (default: the checkpoint's)")
@@ -215,7 +229,7 @@ def cmd_eval(args: argparse.Namespace) -> dict:
     from twin.fileio import write_json_atomic
 
     spec = load_data_yaml(args.data)
-    model = open_for_eval(args.weights, onnx=args.onnx, imgsz=args.imgsz, device=args.device)
+    model = open_for_eval(args.weights, onnx=args.onnx, runtime=args.runtime, imgsz=args.imgsz, device=args.device)
     model.check_classes(spec.names, args.data)
     dataset = DetectionDataset(spec, args.split, model.imgsz, augment=False, limit=args.limit)
     result = evaluate(
@@ -251,6 +265,7 @@ def cmd_detect(args: argparse.Namespace) -> dict:
     det = load_detector(
         args.weights,
         onnx=args.onnx,
+        runtime=args.runtime,
         imgsz=args.imgsz,
         device=args.device,
         conf_threshold=args.conf,
@@ -270,7 +285,8 @@ def cmd_detect(args: argparse.Namespace) -> dict:
             write_png_atomic(vis, draw_detections(image, found))
             entry["vis"] = str(vis)
         results.append(entry)
-    return {"command": "detect", "backend": "onnxruntime" if args.onnx else "torch", "images": results}
+    backend = args.runtime if args.runtime != "torch" else ("onnxruntime" if args.onnx else "torch")
+    return {"command": "detect", "backend": backend, "images": results}
 
 
 def cmd_export(args: argparse.Namespace) -> dict:

@@ -88,6 +88,8 @@ OPTIMIZERS: tuple[str, ...] = ("adam", "sgd")
 #: (cx, cy, w, h [px], objectness x class probability), the YOLOv8-style head the ultralytics package decodes
 #: (`twin export`'s default).
 LAYOUTS = ("yolov5", "ultralytics")
-#: What a checkpoint can run on (twin.detect.infer.load_detector): ONNX Runtime's CPU provider (on its
-#: export, made once to a cache) or torch.
-RUNTIMES = ("onnxruntime", "torch")
+#: What a checkpoint can run on (twin.detect.infer.load_detector): ONNX Runtime's CPU provider or OpenVINO's
+#: CPU plugin (both on its export, made once to a cache), or torch.
+RUNTIMES = ("onnxruntime", "openvino", "torch")
+#: The runtimes that run an ONNX file (twin export's, float or int8).
+ONNX_RUNTIMES = ("onnxruntime", "openvino")

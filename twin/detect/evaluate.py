@@ -284,7 +284,7 @@ class EvalModel:
         source: The checkpoint or ONNX file.
         label: Model label (e.g. "YOLOv5s-CBAM", " int8" appended for a quantized ONNX model).
         device: Where ``forward`` runs.
-        onnx: Whether it is an ONNX Runtime model.
+        onnx: Whether it is an ONNX model (ONNX Runtime or OpenVINO).
     """
 
     forward: Callable[[torch.Tensor], torch.Tensor]
@@ -317,20 +317,27 @@ def open_for_eval(
     weights: str | Path | None = None,
     *,
     onnx: str | Path | None = None,
+    runtime: str = "torch",
     imgsz: int | None = None,
     device: str = "cpu",
 ) -> EvalModel:
-    """Open the ONNX model ``onnx`` (ONNX Runtime, CPU only), or else the checkpoint ``weights`` (default: the
-    shipped YOLOv5s-I) BN-fused on ``device``, at ``imgsz`` (default: the model's own)."""
+    """Open the ONNX model ``onnx`` (on ``runtime`` if that is OpenVINO, else ONNX Runtime; CPU only), or
+    else the checkpoint ``weights`` (default: the shipped YOLOv5s-I): BN-fused on ``device`` for torch, its
+    cached export for ONNX Runtime and OpenVINO; at ``imgsz`` (default: the model's own)."""
+    from twin.detect.config import ONNX_RUNTIMES
     from twin.detect.device import resolve_device
+    from twin.detect.infer import open_onnx, runtime_model
     from twin.errors import ConfigError
 
+    if onnx is None and runtime != "torch":
+        onnx = runtime_model(weights, runtime)  # ConfigError for an unknown runtime
     if onnx is not None:
         if device != "cpu":
-            raise ConfigError("--onnx runs on ONNX Runtime's CPU provider; leave --device out (or use --weights)")
-        from twin.detect.export import OnnxDetector
-
-        onnx_det = OnnxDetector(onnx, imgsz=imgsz)
+            raise ConfigError(
+                "ONNX models run on the CPU (ONNX Runtime, OpenVINO); leave --device out (or use --weights with "
+                "--runtime torch)"
+            )
+        onnx_det = open_onnx(onnx, runtime if runtime in ONNX_RUNTIMES else "onnxruntime", imgsz=imgsz)
         return EvalModel(onnx_det.raw_output, onnx_det, str(onnx), onnx_det.label, torch.device("cpu"), onnx=True)
     from twin.detect.checkpoint import load_model
     from twin.detect.infer import Detector, weights_path

@@ -373,22 +373,27 @@ class OnnxDetector(BaseDetector):
         output = self.session.get_outputs()[0]
         self.input_name, self.output_name = self.session.get_inputs()[0].name, output.name
         #: Raw output layout of the file, one of :data:`LAYOUTS`.
-        self.layout = info.layout or _layout_from_shape(output.shape, len(self.names), path)
+        self.layout = info.layout or layout_from_shape(output.shape, len(self.names), path)
         shape = self.session.get_inputs()[0].shape
         self.dynamic = not all(isinstance(s, int) for s in shape)
         self.rect = self.rect and self.dynamic
 
     def forward(self, x: np.ndarray) -> torch.Tensor:
         (out,) = self.session.run([self.output_name], {self.input_name: x})
-        if self.layout == "ultralytics":
-            # (B, 4 + nc, N) with scores obj x cls -> (B, N, 5 + nc) with obj 1: twin's NMS then keeps the same
-            # boxes as from the yolov5 layout (its obj > conf pre-filter is implied by obj x cls > conf)
-            out = out.transpose(0, 2, 1)
-            out = np.concatenate((out[..., :4], np.ones_like(out[..., :1]), out[..., 4:]), 2)
-        return torch.from_numpy(np.ascontiguousarray(out))
+        return torch.from_numpy(np.ascontiguousarray(to_twin_layout(out, self.layout)))
 
 
-def _layout_from_shape(shape: Sequence[int | str | None], nc: int, path: str | Path) -> str:
+def to_twin_layout(out: np.ndarray, layout: str) -> np.ndarray:
+    """A raw output in ``layout`` (:data:`LAYOUTS`) as twin's ``(B, N, 5 + nc)``."""
+    if layout == "ultralytics":
+        # (B, 4 + nc, N) with scores obj x cls -> (B, N, 5 + nc) with obj 1: twin's NMS then keeps the same
+        # boxes as from the yolov5 layout (its obj > conf pre-filter is implied by obj x cls > conf)
+        out = out.transpose(0, 2, 1)
+        out = np.concatenate((out[..., :4], np.ones_like(out[..., :1]), out[..., 4:]), 2)
+    return out
+
+
+def layout_from_shape(shape: Sequence[int | str | None], nc: int, path: str | Path) -> str:
     """The layout of an output whose metadata does not name one: 5 + nc values last, or 4 + nc first."""
     if len(shape) == 3 and shape[2] == 5 + nc:
         return "yolov5"

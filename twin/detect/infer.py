@@ -7,7 +7,7 @@ from __future__ import annotations
 import contextlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import overload
+from typing import TYPE_CHECKING, overload
 
 import cv2
 import numpy as np
@@ -17,11 +17,15 @@ from twin.detect import SHIPPED_WEIGHTS
 from twin.detect.augment import letterbox
 from twin.detect.boxes import non_max_suppression
 from twin.detect.checkpoint import load_model
-from twin.detect.config import RUNTIMES
+from twin.detect.config import ONNX_RUNTIMES, RUNTIMES
 from twin.detect.data import read_image
 from twin.detect.device import resolve_device
 from twin.detect.model import YOLOv5
 from twin.errors import CheckpointError, ConfigError
+
+if TYPE_CHECKING:
+    from twin.detect.export import OnnxDetector
+    from twin.detect.openvino_runtime import OpenVinoDetector
 
 
 @dataclass(frozen=True)
@@ -221,8 +225,8 @@ def weights_path(weights: str | Path | None = None) -> Path:
 
 def runtime_model(weights: str | Path | None, runtime: str) -> Path | None:
     """The ONNX file ``runtime`` runs the checkpoint ``weights`` (:func:`weights_path`) from: its export
-    (:func:`twin.detect.export.cached_onnx`, made here if it is not yet cached) for ONNX Runtime, None for
-    torch. ConfigError for a runtime not in :data:`RUNTIMES`."""
+    (:func:`twin.detect.export.cached_onnx`, made here if it is not yet cached) for ONNX Runtime and
+    OpenVINO, None for torch. ConfigError for a runtime not in :data:`RUNTIMES`."""
     if runtime not in RUNTIMES:
         raise ConfigError(f"unknown detector runtime {runtime!r}; choose one of: {', '.join(RUNTIMES)}")
     if runtime == "torch":
@@ -242,24 +246,40 @@ def load_detector(
     device: str = "cpu",
     **kwargs,
 ) -> BaseDetector:
-    """The detector to run: the ONNX model ``onnx`` on ONNX Runtime's CPU provider when given, else the
-    checkpoint ``weights`` (default: the shipped YOLOv5s-I, see :func:`weights_path`) on ``runtime``: torch
-    on ``device``, or ONNX Runtime on its export (:func:`twin.detect.export.cached_onnx`; the same
-    detections, faster on a CPU).
+    """The detector to run: the ONNX model ``onnx`` when given (on ``runtime`` if that is OpenVINO, else on
+    ONNX Runtime's CPU provider), else the checkpoint ``weights`` (default: the shipped YOLOv5s-I, see
+    :func:`weights_path`) on ``runtime``: torch on ``device``, or ONNX Runtime or OpenVINO on its export
+    (:func:`twin.detect.export.cached_onnx`; the same detections, faster on a CPU).
 
     Args:
         runtime: One of :data:`RUNTIMES`.
-        threads: ONNX Runtime's intra-op threads (None: its default; torch's are the process's own).
+        threads: The ONNX runtime's inference threads (None: its default; torch's are the process's own).
         imgsz: Letterbox side [px] (default: the model's own).
         **kwargs: conf_threshold, iou_threshold, max_det, rect (see :class:`BaseDetector`).
     """
     if onnx is None:
         onnx = runtime_model(weights, runtime)
     if onnx is not None:
-        from twin.detect.export import OnnxDetector
-
-        return OnnxDetector(onnx, imgsz=imgsz, threads=threads, **kwargs)
+        onnx_runtime = runtime if runtime in ONNX_RUNTIMES else "onnxruntime"
+        return open_onnx(onnx, runtime=onnx_runtime, imgsz=imgsz, threads=threads, **kwargs)
     return Detector.from_checkpoint(weights_path(weights), imgsz=imgsz, device=device, **kwargs)
+
+
+def open_onnx(path: str | Path, runtime: str = "onnxruntime", **kwargs) -> OnnxDetector | OpenVinoDetector:
+    """The detector that runs the ONNX file ``path`` on ``runtime`` (one of :data:`ONNX_RUNTIMES`).
+
+    Args:
+        **kwargs: imgsz, threads, conf_threshold, iou_threshold, max_det, rect.
+    """
+    if runtime not in ONNX_RUNTIMES:
+        raise ConfigError(f"an ONNX model runs on one of: {', '.join(ONNX_RUNTIMES)}; got {runtime!r}")
+    if runtime == "openvino":
+        from twin.detect.openvino_runtime import OpenVinoDetector
+
+        return OpenVinoDetector(path, **kwargs)
+    from twin.detect.export import OnnxDetector
+
+    return OnnxDetector(path, **kwargs)
 
 
 def draw_detections(image: np.ndarray, detections: list[Detection]) -> np.ndarray:
