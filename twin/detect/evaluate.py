@@ -324,9 +324,8 @@ def open_for_eval(
     """Open the ONNX model ``onnx`` (on ``runtime`` if that is OpenVINO, else ONNX Runtime; CPU only), or
     else the checkpoint ``weights`` (default: the shipped YOLOv5s-I): BN-fused on ``device`` for torch, its
     cached export for ONNX Runtime and OpenVINO; at ``imgsz`` (default: the model's own)."""
-    from twin.detect.config import ONNX_RUNTIMES
     from twin.detect.device import resolve_device
-    from twin.detect.infer import open_onnx, runtime_model
+    from twin.detect.infer import onnx_runtime_of, open_onnx, runtime_model
     from twin.errors import ConfigError
 
     if onnx is None and runtime != "torch":
@@ -337,7 +336,7 @@ def open_for_eval(
                 "ONNX models run on the CPU (ONNX Runtime, OpenVINO); leave --device out (or use --weights with "
                 "--runtime torch)"
             )
-        onnx_det = open_onnx(onnx, runtime if runtime in ONNX_RUNTIMES else "onnxruntime", imgsz=imgsz)
+        onnx_det = open_onnx(onnx, onnx_runtime_of(runtime), imgsz=imgsz)
         return EvalModel(onnx_det.raw_output, onnx_det, str(onnx), onnx_det.label, torch.device("cpu"), onnx=True)
     from twin.detect.checkpoint import load_model
     from twin.detect.infer import Detector, weights_path

@@ -260,9 +260,14 @@ def load_detector(
     if onnx is None:
         onnx = runtime_model(weights, runtime)
     if onnx is not None:
-        onnx_runtime = runtime if runtime in ONNX_RUNTIMES else "onnxruntime"
-        return open_onnx(onnx, runtime=onnx_runtime, imgsz=imgsz, threads=threads, **kwargs)
+        return open_onnx(onnx, runtime=onnx_runtime_of(runtime), imgsz=imgsz, threads=threads, **kwargs)
     return Detector.from_checkpoint(weights_path(weights), imgsz=imgsz, device=device, **kwargs)
+
+
+def onnx_runtime_of(runtime: str) -> str:
+    """What runs an ONNX file when ``runtime`` is asked for: itself if it is one of :data:`ONNX_RUNTIMES`,
+    else ONNX Runtime (an ``--onnx`` model with the default ``--runtime torch``)."""
+    return runtime if runtime in ONNX_RUNTIMES else "onnxruntime"
 
 
 def open_onnx(path: str | Path, runtime: str = "onnxruntime", **kwargs) -> OnnxDetector | OpenVinoDetector:
