@@ -326,6 +326,73 @@ def test_a_failed_grasp_is_retried_from_a_new_image(detector, calibration):
     assert ep.truth.final == ["flange_coupling"]
 
 
+class PlaceUnreachableOnce(EpisodeObserver):
+    """The first bin place pose cannot be reached (as when a bin's pile is too high for the arm) and the
+    table has no free spot: records where the part lies after that attempt."""
+
+    def __init__(self, sim_ref: dict):
+        self.sim_ref, self.after_first = sim_ref, None
+
+    def on_pick(self, pick) -> None:
+        if self.after_first is None:
+            self.after_first = self.sim_ref["sim"].part_pose(0)
+
+
+def test_a_part_whose_bin_cannot_be_reached_is_let_go_where_it_lay_and_grasped_another_way(
+    detector, calibration, monkeypatch
+):
+    """No bin pose reachable and no free spot to set the part aside: the fingers let go of it where it lay
+    (the lift had not started) and the attempt counts as failed; the next one grasps it another way and
+    sorts it. Before, the episode ended with a MotionError."""
+    from twin.cell import placing
+    from twin.cell.motion import CellArm
+
+    plan_over, tries = CellArm.plan_over, []
+
+    def first_place_fails(self, q_start, T_options, *args, **kwargs):
+        tries.append(1)
+        return (
+            (None, "unreachable (a test)") if len(tries) == 1 else plan_over(self, q_start, T_options, *args, **kwargs)
+        )
+
+    monkeypatch.setattr(CellArm, "plan_over", first_place_fails)
+    monkeypatch.setattr(placing, "free_spot", lambda *args, **kwargs: None)
+    ref, watch = {}, []
+
+    def observers(sim, perception):
+        ref["sim"], ref["before"] = sim, sim.part_pose(0)
+        watch.append(PlaceUnreachableOnce(ref))
+        return watch
+
+    ep = run_sim_episode(["elbow"], seed=3, detector=detector, calibration=calibration, make_observers=observers)
+    first, *rest = ep.record.picks
+    assert ep.record.error is None and ep.record.stop_reason == "table clear"
+    assert (first.outcome, first.stage) == (MISSED, "place (unreachable)") and "let go where it lay" in first.note
+    moved = np.linalg.norm(watch[0].after_first[:3, 3] - ref["before"][:3, 3])
+    assert moved < 0.01  # put back down where it was, not carried off or dropped from a height
+    assert rest and rest[-1].outcome == PLACED and ep.truth.final == ["elbow"]
+    assert not np.allclose(rest[0].grasp.T_base_tcp, first.grasp.T_base_tcp)  # the failed grasp is avoided
+
+
+def test_the_bins_count_a_part_where_it_went_not_where_it_was_meant_to_go():
+    from twin.cell.placing import BinFill
+    from twin.cell.records import DROPPED, SET_ASIDE, PickRecord
+
+    layout, fill = sim_layout(), BinFill().with_part("valve", sim_layout())
+
+    def after(**outcome):
+        pick = dataclasses.replace(PickRecord(0, 0, "elbow", 0.9, np.zeros(3), None), **outcome)
+        return fill.after(pick, layout).counts
+
+    assert after() == {"valve": 1, "elbow": 1}
+    assert after(held_class="tee_valve") == {"valve": 1, "tee_valve": 1}  # rerouted: only where it went
+    assert after(outcome=DROPPED, stage="transfer") == {"valve": 1, "elbow": 1}  # it may have fallen in
+    assert after(outcome=DROPPED, stage="transfer (blocked)") == {"valve": 1}  # put back down on the table
+    assert after(outcome=SET_ASIDE, set_aside_to=np.zeros(3)) == {"valve": 1}
+    assert after(outcome=PLACED, set_aside_to=np.zeros(3)) == {"valve": 1}  # reroute: set down on the table
+    assert after(outcome=MISSED, stage="place (unreachable)") == {"valve": 1}
+
+
 def decisions(ep):
     return [(p.cls, p.outcome, np.round(p.grasp.T_base_tcp, 9).tolist()) for p in ep.record.picks]
 

@@ -449,9 +449,11 @@ class SortingCell:
             poses = placing.set_aside_poses(plan.T_grasp, pick.set_aside_to, cfg)
             self._place(attempt, pick, poses, lead_in=self.arm.lift_off(plan, plan.T_above[2, 3]))
         else:
+            fill = self.bin_fill
             poses = self._bin_poses(pick.cls, pick, plan.T_above)  # counts the part into its bin's pile first
             top = placing.carry_height(self.layout, self.bin_fill, pick.grasp.height, cfg)
             self._place(attempt, pick, poses, verify=True, lead_in=self.arm.lift_off(plan, top), carry_top=top)
+            self.bin_fill = fill.after(pick, self.layout)
 
     def _bin_poses(self, cls: str, pick: PickRecord, T_held: np.ndarray) -> list[np.ndarray]:
         """Release poses over the bin of ``cls`` for the held part; counts it into that bin's fill."""
@@ -498,6 +500,17 @@ class SortingCell:
                 place, why = self.arm.plan_over(q_start, T_options, clearances, speed, v_start)
         if place is None:
             spot = None if pick.set_aside_to is not None else self._free_spot(attempt.look.frame)
+            if spot is None and lead_in is not None:
+                # nowhere to take it, but the fingers still hold it where it lay (the lift has not started):
+                # let go and lift; a failed attempt, and the next one grasps the part another way (the
+                # planner avoids this grasp)
+                pick.outcome, pick.stage = MISSED, "place (unreachable)"
+                pick.note = f"place pose unreachable ({why}) and no free spot; let go where it lay"
+                timer.enter("recovery")
+                ctrl.open_gripper(pick.grasp.opening)
+                self.arm.wait("release", may_block=True)
+                self.arm.run("lift", attempt.chosen.plan.lift)
+                return
             if spot is None:
                 raise MotionError(f"cannot reach the place pose for the {pick.cls} part: {why}")
             # the wrist cannot turn there from here: put the part down on the table and start again

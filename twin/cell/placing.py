@@ -15,6 +15,7 @@ import numpy as np
 
 from twin.cell.config import CellConfig
 from twin.cell.layout import Bin, CellLayout
+from twin.cell.records import DROPPED, PLACED, PickRecord
 from twin.control.ik import top_down_pose
 from twin.geometry import rotation_about_z
 from twin.scene.catalog import part_info
@@ -42,6 +43,16 @@ class BinFill:
         """The fill after one more part of class ``cls`` went into its bin."""
         n = self.count(cls) + 1
         return BinFill({**self.counts, cls: n}, {**self.piles, cls: pile_height(cls, layout.bin_for(cls), n)})
+
+    def after(self, pick: PickRecord, layout: CellLayout) -> BinFill:
+        """The fill after ``pick``: the part counts into the bin it was let go over (the one it was rerouted to
+        when the check found another part in the fingers), not into a bin it never reached (set aside, let go
+        on the table, or put back down when the way was blocked). A part lost on the way counts into the bin
+        it was carried to: it may have fallen in, and a pile taken too high costs less than one taken too
+        low."""
+        into_bin = pick.outcome == PLACED and pick.set_aside_to is None
+        lost_on_the_way = pick.outcome == DROPPED and pick.stage == "transfer"
+        return self.with_part(pick.held_class or pick.cls, layout) if into_bin or lost_on_the_way else self
 
 
 #: A part at least this wide for its length (footprint lying on its largest face) is "square": turned to a
