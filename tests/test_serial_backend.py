@@ -732,7 +732,10 @@ def test_seized_joint_with_little_travel_is_flagged_as_a_slow_move():
     # the fault counts motion time: the first move runs healthy, the second seizes 60 % of the way in
     planned = plan_joint_move(np.zeros(6), step, UR5E_QD_MAX, UR5E_QDD_MAX).duration
     fault = Fault(FaultKind.STUCK_JOINT, joint=2, after=1.6 * planned)
-    with emulator(faults=[fault]) as emu, host(emu.url) as ctrl:
+    # the cabinet's clock stands while the host has not fed it: a host stall of ~0.1 s (a GC pause in a long
+    # test session) would otherwise hold the healthy move at its last waypoint long enough, on a clock 3x
+    # real time, for the fault to strike in that move
+    with emulator(faults=[fault], wait_for_host=True) as emu, host(emu.url) as ctrl:
         q0 = ctrl.read_joints()
         healthy = ctrl.move_joints(q0 + step)
         assert ctrl.wait_until_reached(20.0)
