@@ -4,7 +4,7 @@ One frame each of random development tables (seeds 200..499 by default, 6-12 par
 benchmark lays them out; not the held-out seeds of bench_sort). Every detection with score >= 0.5 is
 matched to the visible parts (>= 200 px) at IoU >= 0.5; for each predicted class and threshold the share
 of matched detections whose true class differs, also split into isolated boxes and boxes overlapped by
-another detection. twin.cell.episode.CLASS_PICK_CONFIDENCE comes from this table.
+another detection. twin.cell.config.CLASS_PICK_CONFIDENCE comes from this table.
 
 With ``--weights`` another checkpoint than the shipped one is measured (its pick thresholds go into a
 ``twin run --cell-config`` file as ``class_confidence``).

@@ -26,7 +26,8 @@ from twin.cell.layout import Bin, CellLayout
 from twin.cell.perception import CELL, HeightMap, PartView, box_overlaps
 from twin.detect.infer import Detection
 
-CFG = CellConfig()
+# one class above the 0.6 floor, as bench_class_confidence sets them (the shipped table follows the weights)
+CFG = CellConfig(class_confidence={"valve": 0.7})
 LAYOUT = CellLayout(
     pick_region=(0.2, 0.8, -0.3, 0.3),
     table_height=0.0,

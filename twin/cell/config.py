@@ -21,12 +21,12 @@ from twin.scene.catalog import part_classes
 
 #: Pick thresholds above the floor for the classes the shipped detector confuses, measured by
 #: benchmarks/bench_class_confidence.py on 300 development tables (seeds 200..499, one frame each,
-#: detections matched to the true parts at IoU 0.5) for the YOLOv5s-I shipped on 2026-12-24 (640 px, 34
+#: detections matched to the true parts at IoU 0.5) for the YOLOv5s-I shipped on 2026-12-25 (640 px, all 60
 #: epochs); each is the lowest score at which at most 0.5 % of that class's detections are another part:
-#: predicted valves 4 of 427 wrong at >= 0.6, 2 of 401 at >= 0.7. At >= 0.6: six-port valves 2 of 439,
-#: elbows 1 of 382, flange couplings 1 of 421, tee valves 0 of 418 (0.7 for the weights before), screwdrivers
-#: 0 of 363.
-CLASS_PICK_CONFIDENCE = {"valve": 0.7}
+#: predicted screwdrivers 3 of 389 wrong at >= 0.6, 0 of 363 at >= 0.7. At >= 0.6: tee valves 2 of 424,
+#: valves 2 of 439 (0.7 for the weights before), six-port valves 1 of 443, flange couplings 1 of 422, elbows
+#: 0 of 385. All the wrong ones overlap another detection.
+CLASS_PICK_CONFIDENCE = {"screwdriver": 0.7}
 
 #: What the cell runs its detector on unless told otherwise (twin.detect.config.RUNTIMES): ONNX Runtime,
 #: as a cell deployed on a CPU would (the same detections as torch, faster: 0.20 s against 0.23 s a 640x480
