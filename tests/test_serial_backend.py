@@ -740,8 +740,11 @@ def test_seized_joint_with_little_travel_is_flagged_as_a_slow_move():
         healthy = ctrl.move_joints(q0 + step)
         assert ctrl.wait_until_reached(20.0)
         assert ctrl.status().errors == ()  # a healthy move of the same length is not flagged
+        assert emu.stats.faults_injected == {}  # the fault strikes in the second move, not in this one
         seized = ctrl.move_joints(q0)
-        assert abs(seized.duration - healthy.duration) < 1e-9
+        # the same travel back: the same plan but for the wire's rounding of the measured start, which may
+        # stretch it by a command period to respect the limits
+        assert abs(seized.duration - healthy.duration) <= 2 * ctrl.limits.command_period + 1e-9
         assert ctrl.wait_until_reached(30.0)
         assert emu.stats.faults_injected == {"stuck-joint": 1} and emu.snapshot()["fault"] == "NONE"
         (note,) = [e for e in ctrl.status().errors if e.startswith("slow move")]
