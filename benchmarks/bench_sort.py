@@ -19,8 +19,8 @@ The summary adds the cell time per phase and the clean picks' median cycle time 
 perception time allowed on the simulated clock beside the measured wall time, and per class the sorted rate.
 
 Run: ``python benchmarks/bench_sort.py [--episodes 100] [--first-seed 10000] [--parts 6 12] [--piled] [--workers 2]
-[--executor local|ray] [--ray-address ADDR] [--weights FILE] [--runtime onnxruntime|torch] [--cell-config FILE]
-[--json FILE] [--no-record]``
+[--executor local|ray] [--ray-address ADDR] [--weights FILE | --onnx FILE] [--runtime onnxruntime|openvino|torch]
+[--cell-config FILE] [--json FILE] [--no-record]``
 """
 
 from __future__ import annotations
@@ -50,8 +50,12 @@ def main() -> None:
     ap.add_argument("--ray-address", help="Ray cluster (auto, ray://HOST:PORT; default: a Ray started here)")
     ap.add_argument("--weights", type=Path, help="detector checkpoint (default: the shipped YOLOv5s-I)")
     ap.add_argument(
-        "--runtime", choices=("onnxruntime", "torch"), default="onnxruntime", help="what the detector runs on"
+        "--runtime",
+        choices=("onnxruntime", "openvino", "torch"),
+        default="onnxruntime",
+        help="what the detector runs on",
     )
+    ap.add_argument("--onnx", type=Path, help="an ONNX model instead of --weights (twin export, fp32 or --int8)")
     ap.add_argument("--cell-config", type=Path, help="cell settings file (twin run --cell-config)")
     ap.add_argument("--json", type=Path, help="write every episode's record and truth here")
     ap.add_argument("--no-record", action="store_true", help="do not append to RESULTS.md")
@@ -66,7 +70,9 @@ def main() -> None:
     from twin.fileio import write_json_atomic
 
     settings = CellConfig.load(args.cell_config).to_json() if args.cell_config else {}
-    weights = str(args.weights) if args.weights else None
+    if args.weights and args.onnx:
+        ap.error("--weights and --onnx each name the detector: give one")
+    weights = str(args.onnx or args.weights) if args.onnx or args.weights else None
     done = 0
 
     def progress(outcome) -> None:
@@ -91,7 +97,9 @@ def main() -> None:
         seeds = range(args.first_seed, args.first_seed + args.episodes)
         jobs = [EpisodeJob(s, str(calibration), tuple(args.parts), args.piled, settings) for s in seeds]
         t0 = time.perf_counter()
-        campaign = run_campaign(jobs, ex, weights=args.weights, runtime=args.runtime, on_result=progress)
+        campaign = run_campaign(
+            jobs, ex, weights=args.weights, runtime=args.runtime, onnx=args.onnx, on_result=progress
+        )
         total_wall = time.perf_counter() - t0
     if campaign.interrupted:
         print(f"interrupted: {len(campaign.results)} episodes finished, nothing recorded", file=sys.stderr)

@@ -148,6 +148,28 @@ def test_twin_run_episodes_summarises_a_campaign(calibration, tmp_path) -> None:
     assert "2 episodes" in (out / "report.md").read_text()
 
 
+def test_a_campaign_runs_an_onnx_model_on_openvino(calibration, tmp_path, capsys) -> None:
+    """`twin run --episodes N --onnx F --runtime openvino`: every worker runs that file (as an int8 export
+    would run, the fastest path on a CPU); a file that is not a model is refused once, before any episode."""
+    from twin.detect import SHIPPED_WEIGHTS
+    from twin.detect.export import export_onnx
+
+    model = export_onnx(SHIPPED_WEIGHTS, tmp_path / "m.onnx")
+    summary_file = tmp_path / "campaign.json"
+    argv = ["run", "--episodes", "2", "--seed", "40", "--parts", "1", "--workers", "2", "--no-progress"]
+    argv += ["--calibration", str(calibration), "--onnx", str(model), "--runtime", "openvino"]
+    assert main([*argv, "--out", str(tmp_path / "o"), "--json", str(summary_file)]) == 0
+    summary = json.loads(summary_file.read_text())
+    assert summary["episodes_finished"] == 2 and summary["crashed"] == [] and summary["truth"]["correct_bin"] == 2
+    broken = tmp_path / "broken.onnx"
+    broken.write_bytes(b"not a model")
+    argv[argv.index(str(model))] = str(broken)
+    assert main([*argv, "--out", str(tmp_path / "o2")]) == 2
+    assert "broken.onnx" in capsys.readouterr().err and not (tmp_path / "o2").exists()
+    assert main([*argv, "--weights", str(SHIPPED_WEIGHTS), "--out", str(tmp_path / "o3")]) == 2
+    assert "--weights and --onnx" in capsys.readouterr().err
+
+
 def test_ctrl_c_in_a_campaign_keeps_the_episodes_that_finished(calibration) -> None:
     def interrupt(outcome) -> None:
         raise KeyboardInterrupt  # as Ctrl-C arriving while the first result is handled

@@ -73,13 +73,15 @@ class Campaign:
 _worker: dict = {}
 
 
-def _init_worker(weights: str | None, threads: int, runtime: str = CELL_RUNTIME) -> None:
+def _init_worker(weights: str | None, threads: int, runtime: str = CELL_RUNTIME, onnx: str | None = None) -> None:
     import torch
 
     from twin.detect.infer import load_detector
 
     torch.set_num_threads(threads)  # the workers share the cores: one thread each
-    _worker["detector"] = load_detector(Path(weights) if weights else None, runtime=runtime, threads=threads)
+    _worker["detector"] = load_detector(
+        Path(weights) if weights else None, onnx=Path(onnx) if onnx else None, runtime=runtime, threads=threads
+    )
 
 
 def run_job(job: EpisodeJob) -> EpisodeResult:
@@ -109,6 +111,7 @@ def run_campaign(
     *,
     weights: Path | None = None,
     runtime: str = CELL_RUNTIME,
+    onnx: Path | None = None,
     on_result: Callable[[TaskDone | TaskFailure], None] | None = None,
 ) -> Campaign:
     """Run ``jobs`` on ``executor``; ``on_result`` sees each outcome as it arrives (progress lines).
@@ -116,12 +119,17 @@ def run_campaign(
     Args:
         weights: Detector checkpoint every worker loads (default: the shipped YOLOv5s-I); on Ray a path
             every node sees.
-        runtime: What the workers run it on (twin.detect.infer.RUNTIMES); for ONNX Runtime it is exported
-            here first, once (twin.detect.export.cached_onnx), not by every worker at the same time.
+        runtime: What the workers run it on (twin.detect.infer.RUNTIMES); for ONNX Runtime and OpenVINO it
+            is exported here first, once (twin.detect.export.cached_onnx), not by every worker at the same time.
+        onnx: An ONNX model to run instead of ``weights`` (``twin export``, fp32 or int8; on OpenVINO with
+            ``runtime="openvino"``, else on ONNX Runtime); opened here once to check it.
     """
-    from twin.detect.infer import runtime_model
+    from twin.detect.infer import load_detector, runtime_model
 
-    runtime_model(weights, runtime)  # checked, and exported here once
+    if onnx is None:
+        runtime_model(weights, runtime)  # checked, and exported here once
+    else:
+        load_detector(onnx=onnx, runtime=runtime, threads=1)  # a missing or unreadable file fails here, once
     results: list[EpisodeResult] = []
     crashed: list[TaskFailure] = []
     interrupted = False
@@ -129,7 +137,7 @@ def run_campaign(
         run_job,
         jobs,
         setup=_init_worker,
-        setup_args=(str(weights) if weights else None, 1, runtime),
+        setup_args=(str(weights) if weights else None, 1, runtime, str(onnx) if onnx else None),
         env=worker_env(),
         key=lambda job: job.seed,
     )

@@ -212,12 +212,28 @@ def _sim_episode(args, detector, calibration: Path, backend: str, title: str, ou
     return _finish(args, summary, keeper, files, title, output)
 
 
+def _one_detector(args: argparse.Namespace) -> None:
+    """--weights and --onnx name two detectors: refuse both at once (ConfigError)."""
+    from twin.errors import ConfigError
+
+    if args.weights is not None and args.onnx is not None:
+        raise ConfigError("--weights and --onnx each name the detector: give one (an ONNX file is `twin export`'s)")
+
+
+def _detector(args: argparse.Namespace):
+    """The detector of --weights (default: the shipped YOLOv5s-I) or --onnx, on --runtime."""
+    from twin.detect.infer import load_detector
+
+    _one_detector(args)
+    return load_detector(args.weights, onnx=args.onnx, runtime=args.runtime)
+
+
 def cmd_demo(args: argparse.Namespace) -> dict:
     """Calibrate the simulated cell, clear a random table with the shipped detector, report."""
     from twin.calib.simulated import calibrate_handeye_sim
     from twin.calib.store import save_calibration
-    from twin.detect.infer import load_detector
 
+    _one_detector(args)  # before the calibration, not after it
     out = Path(args.out)
     args.rerun = args.rerun if args.rerun is not None else out / "demo.rrd"
     with _output(args, DEMO_FILES) as output:  # everything into a staged copy of OUT, swapped in at the end
@@ -230,7 +246,7 @@ def cmd_demo(args: argparse.Namespace) -> dict:
             f"residual {record.score * 1000:.2f} mm -> {calibration}",
             file=sys.stderr,
         )
-        detector = load_detector(args.weights, runtime=args.runtime)  # default: the shipped YOLOv5s-I
+        detector = _detector(args)
         summary = _sim_episode(args, detector, output.path(calibration), "sim", "twin demo", output)
     summary["calibration"] = {"file": str(calibration), "method": record.method, "residual_mm": record.score * 1000}
     return summary
@@ -238,9 +254,8 @@ def cmd_demo(args: argparse.Namespace) -> dict:
 
 def cmd_run(args: argparse.Namespace) -> dict:
     """The sorting loop on the chosen backend and camera."""
-    from twin.detect.infer import load_detector
-
     _check_backend(args)
+    _one_detector(args)
     layout = None
     if args.layout is not None:  # checked before anything starts, whichever camera
         from twin.cell.layout import CellLayout
@@ -249,7 +264,7 @@ def cmd_run(args: argparse.Namespace) -> dict:
     if args.episodes > 1:
         return _campaign(args)
     with _output(args, RUN_FILES) as output:
-        detector = load_detector(args.weights, runtime=args.runtime)  # default: the shipped YOLOv5s-I
+        detector = _detector(args)
         if args.camera == "sim":
             return _sim_episode(args, detector, args.calibration, args.backend, "twin run", output)
         return _real_episode(args, detector, layout, output)
@@ -293,7 +308,9 @@ def _campaign(args: argparse.Namespace) -> dict:
                 bar.write(f"twin: seed {outcome.key} crashed twice: {outcome.error}", file=sys.stderr)
 
         try:
-            campaign = run_campaign(jobs, executor, weights=args.weights, runtime=args.runtime, on_result=progress)
+            campaign = run_campaign(
+                jobs, executor, weights=args.weights, runtime=args.runtime, onnx=args.onnx, on_result=progress
+            )
         finally:
             bar.close()
         summary = {
@@ -396,6 +413,12 @@ def _common(p: argparse.ArgumentParser, out_default: Path | None) -> None:
         default=CELL_RUNTIME,
         help=f"what the detector runs on (default {CELL_RUNTIME}: the checkpoint exported to ONNX once, to "
         "$TWIN_CACHE_DIR or ~/.cache/twin)",
+    )
+    p.add_argument(
+        "--onnx",
+        type=Path,
+        help="run this ONNX model instead of a checkpoint (`twin export`, fp32 or --int8; the int8 file is fastest "
+        "with --runtime openvino)",
     )
     defaults = CellConfig()  # the help quotes the code's own defaults
     higher = ", ".join(f"{c.replace('_', ' ')} {v:g}" for c, v in sorted(defaults.class_confidence.items()))
