@@ -27,7 +27,8 @@ has native bf16 (avx512_bf16 / amx_bf16) is reported: without it bf16 is emulate
 
 Part ``curve``: the learning curve of a long run that continues across sessions (``--run`` a run folder's
 ``weights/last.pt`` or the packed checkpoint committed between sessions): per validated epoch, image-steps,
-cumulative training hours and validation P / mAP@0.5 / mAP@0.5:0.95; one RESULTS.md row per continuation.
+cumulative training hours and validation P / mAP@0.5 / mAP@0.5:0.95; one RESULTS.md row per continuation
+(``--run-label`` names a phase that started from other weights, whose history starts again at epoch 1).
 
 Run: ``python benchmarks/bench_detector.py --data runs/data/data.yaml [--part ablation|fps|train|curve|both]
 [--recipe cpu|native] [--train-images 500 --epochs 12 --imgsz 256] [--out runs/ablation] [--no-record]``
@@ -387,6 +388,7 @@ def main() -> None:
     p.add_argument("--data", type=Path, required=True, help="data.yaml made by twin dataset")
     p.add_argument("--part", choices=("ablation", "fps", "train", "curve", "both"), default="both")
     p.add_argument("--run", type=Path, help="checkpoint (last.pt or packed) whose learning curve --part curve records")
+    p.add_argument("--run-label", help="what that run is, for its row (e.g. a phase continued from other weights)")
     p.add_argument("--train-sizes", nargs="+", choices=list(TRAIN_SIZES), default=list(TRAIN_SIZES))
     p.add_argument("--train-steps", type=int, default=6, help="timed training steps per size and variant")
     p.add_argument("--compile", action="store_true", help="also time torch.compile (minutes of compilation)")
@@ -426,8 +428,10 @@ def main() -> None:
         )
         r = res["recipe"]
         summary = (
-            f"learning curve, {res['epochs_done']}/{res['epochs_total']} epochs, {res['train_h']} h of training, "
-            f"imgsz {r['imgsz']} load {r['load_size']}, val on {res['val_images']} imgs: {pts}"
+            "learning curve"
+            + (f" of {args.run_label}" if args.run_label else "")
+            + f", {res['epochs_done']}/{res['epochs_total']} epochs, {res['train_h']} h of training, "
+            f"imgsz {r['imgsz']} load {r['load_size']} lr0 {r['lr0']}, val on {res['val_images']} imgs: {pts}"
         )
         if args.no_record:
             print(json.dumps(res, indent=2))

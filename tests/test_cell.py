@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -16,14 +17,18 @@ from twin.cell.config import CellConfig
 from twin.cell.episode import SortingCell
 from twin.cell.grasp import (
     APPROACH_TIP_CLEARANCE,
+    MARKER_PLATE_ABOVE_TCP,
+    MARKER_PLATE_OFFSET,
     TIP_BELOW_TCP,
     GraspPlanner,
     approach_clearance,
     catalog_rule,
     gripper_yaw,
+    half_turned,
+    marker_plate_clear,
 )
 from twin.cell.layout import CellLayout, sim_layout
-from twin.cell.motion import cell_ik
+from twin.cell.motion import CellArm, cell_ik
 from twin.cell.perception import CELL, HeightMap, Perception
 from twin.cell.placing import free_spot, release_offset
 from twin.cell.records import MISSED, PLACED, EpisodeObserver, EpisodeRecord
@@ -32,7 +37,7 @@ from twin.cell.simulated import load_perception, run_sim_episode
 from twin.control.ik import ArmIK, top_down_pose
 from twin.detect import SHIPPED_WEIGHTS
 from twin.detect.infer import Detector
-from twin.errors import CalibrationError, CameraError, ConfigError
+from twin.errors import CalibrationError, CameraError, ConfigError, UnreachableError
 from twin.geometry import make_transform, quat_to_mat, rotation_about_z
 from twin.scene.catalog import part_info
 from twin.sim.camera import SimCamera
@@ -105,6 +110,40 @@ def test_a_retry_avoids_the_grasp_that_failed_and_falls_back_to_it_alone():
     only = GraspPlanner().plan(hm, "valve")
     assert only is not None
     assert GraspPlanner().plan(hm, "valve", avoid=[only]).T_base_tcp == pytest.approx(only.T_base_tcp)
+
+
+def _column(xy, top: float, half: float = 0.006, step: float = 0.002) -> np.ndarray:
+    """Points (N, 3) [m] of an upright column of square section about ``xy``, from the table to ``top``."""
+    g = np.arange(-half, half + 1e-9, step)
+    zs = np.arange(0.01, top + 1e-9, 0.01)
+    x, y, z = np.meshgrid(xy[0] + g, xy[1] + g, zs, indexing="ij")
+    return np.c_[x.ravel(), y.ravel(), z.ravel()]
+
+
+def test_the_marker_plate_keeps_clear_of_a_part_standing_beside_the_grasp():
+    hm = box_map()
+    g = GraspPlanner().plan(hm, "valve")
+    arm = CellArm(SimpleNamespace(), cell_ik(), sim_layout(), CellConfig(), [], READY_QPOS)
+    T = arm.nearest_yaw(g.T_base_tcp, READY_QPOS)  # the way round the wrist turns least to
+    under_plate = T[:2, 3] + MARKER_PLATE_OFFSET * T[:2, 0]  # the plate's centre seen from above
+    screwdriver = _column(under_plate, 0.19)  # standing on its handle, 190 mm tall
+    assert not marker_plate_clear(T, screwdriver)
+    assert marker_plate_clear(half_turned(T), screwdriver)  # the other way round the plate is elsewhere
+    # lower than the plate's underside, or beyond its reach, nothing meets it
+    assert marker_plate_clear(T, _column(under_plate, g.height + MARKER_PLATE_ABOVE_TCP - 0.02))
+    assert marker_plate_clear(T, _column(T[:2, 3] + 0.16 * T[:2, 0], 0.19))
+    # one way round is free: the planner keeps its grasp, and the arm goes the way round that is free
+    assert GraspPlanner().plan(hm, "valve", scene_points=screwdriver).T_base_tcp == pytest.approx(g.T_base_tcp)
+    allowed = arm.nearest_yaw(T, READY_QPOS, lambda Ta: marker_plate_clear(Ta, screwdriver))
+    assert allowed == pytest.approx(half_turned(T))
+    # standing parts on both sides of that grasp: the fingers close the other way, with the plate clear
+    both = np.vstack([screwdriver, _column(T[:2, 3] - MARKER_PLATE_OFFSET * T[:2, 0], 0.19)])
+    turned = GraspPlanner().plan(hm, "valve", scene_points=both)
+    assert turned is not None
+    assert abs(float(np.angle(np.exp(2j * (turned.closing_angle - g.closing_angle))))) / 2 > np.deg2rad(20)
+    assert marker_plate_clear(turned.T_base_tcp, both) or marker_plate_clear(half_turned(turned.T_base_tcp), both)
+    with pytest.raises(UnreachableError, match="marker plate"):
+        arm.nearest_yaw(T, READY_QPOS, lambda Ta: marker_plate_clear(Ta, both))
 
 
 def test_the_descent_starts_above_a_tall_neighbour():
@@ -624,7 +663,6 @@ def test_twin_run_on_the_serial_backend(tmp_path, capsys, calibration):
 def test_observe_pose_is_over_no_bin_and_reached_inside_the_workspace():
     # a part dropped while the arm waits at the observe pose must not land in a bin; from the boot pose
     # the straight joint path swings the tool behind the base, so the move goes through the ready pose
-    from types import SimpleNamespace
 
     from twin.cell.config import CellConfig
     from twin.cell.motion import CellArm

@@ -38,7 +38,7 @@ from twin.cell import choice, placing
 from twin.cell.caught import catch_volume_points, is_caught
 from twin.cell.choice import SpotCounter
 from twin.cell.config import CellConfig
-from twin.cell.grasp import Grasp, GraspPlanner, approach_clearance
+from twin.cell.grasp import Grasp, GraspPlanner, approach_clearance, marker_plate_clear
 from twin.cell.layout import CellLayout
 from twin.cell.motion import CellArm, cell_ik, check_time, clear_time
 from twin.cell.perception import PartView, Perception, check_frame
@@ -301,11 +301,19 @@ class SortingCell:
         found = choice.candidates(look.views, failed, set_aside, cfg)
         left = list(found.left)
         q = self.controller.read_joints()
+        # what the marker plate beside the gripper must clear: everything in the frame up to the highest a
+        # pile of parts may stand (above it: the arm, which will have moved)
+        scene = self.perception.points(look.frame)
+        scene = scene[scene[:, 2] - self.layout.table_height <= cfg.max_pile_height]
         for group, setting_aside in ((found.sure, False), (found.unsure, True)):
             for v in group:
                 assert v.height_map is not None  # choice.screen_views keeps only views with a height map
                 grasp = self.planner.plan(
-                    v.height_map, v.detection.class_name, self.layout.table_height, avoid=self._failed_grasps
+                    v.height_map,
+                    v.detection.class_name,
+                    self.layout.table_height,
+                    avoid=self._failed_grasps,
+                    scene_points=scene,
                 )
                 if grasp is None:
                     top = float(v.position[2]) - self.layout.table_height
@@ -321,7 +329,7 @@ class SortingCell:
                         left.append(left_entry(v, "class uncertain and no free spot to set it aside"))
                         continue
                 try:
-                    T_grasp = self.arm.nearest_yaw(grasp.T_base_tcp, q)
+                    T_grasp = self.arm.nearest_yaw(grasp.T_base_tcp, q, lambda T: marker_plate_clear(T, scene))
                     plan = plan_pick(
                         self.ik,
                         q,

@@ -11,7 +11,9 @@ run of obstacle cells through the part, so that run must
 * stand higher than the pad centre, so the pads squeeze the part and not just graze a lip,
 * rise to the pad centre at both ends, so the pads press on flanks, not on a surface sloping away,
 * meet the pads over most of their width (a face, not a corner squeezed across its diagonal),
-* leave the palm above the fingers clear of anything taller (a part on a pile next to it).
+* leave the palm above the fingers clear of anything taller (a part on a pile next to it),
+* leave the marker plate beside the gripper body clear of anything in the whole frame (a part standing on
+  end next to it), with the gripper one way round or the other.
 
 Among valid candidates the planner takes the one nearest the part's centroid seen from above (least
 torque on the pads), then the one with the most pad contact, then the narrowest; a grasp that already
@@ -33,6 +35,7 @@ import numpy as np
 
 from twin.cell.perception import HeightMap
 from twin.control.ik import top_down_pose
+from twin.geometry import rotation_about_z
 from twin.scene.catalog import part_info
 from twin.sim.robot_spec import robot_spec
 
@@ -48,6 +51,16 @@ MAX_OPENING = robot_spec().gripper_max_opening
 PALM_HALF_JAW = 0.030
 PALM_HALF_CLOSING = 0.050
 PALM_ABOVE_TCP = 0.070
+#: The ArUco marker plate the hand-eye calibration sees (a collision box of the gripper body): its centre
+#: along the tool x axis, its half side, and the height of its underside above the TCP [m]. It reaches 126 mm
+#: out from the tool axis, past a part's height map, so it is checked against the whole frame: a part standing
+#: on end beside the grasp (a screwdriver on its handle, 190 mm tall) would meet it on the way down.
+MARKER_PLATE_OFFSET = 0.085
+MARKER_PLATE_HALF = 0.041
+MARKER_PLATE_ABOVE_TCP = 0.130
+#: Depth points inside the plate's column, taller than its underside less CLEARANCE, that block it (fewer are
+#: stray depth noise).
+MARKER_PLATE_MIN_POINTS = 5
 #: Clearance [m] between an open finger and the part, and below the finger tips.
 CLEARANCE = 0.008
 TIP_CLEARANCE = 0.002
@@ -140,6 +153,41 @@ def approach_clearance(hm: HeightMap, grasp: Grasp, minimum: float) -> float:
     return max(minimum, top + APPROACH_TIP_CLEARANCE + TIP_BELOW_TCP - grasp.height)
 
 
+def marker_plate_clear(T_base_tcp: np.ndarray, points: np.ndarray) -> bool:
+    """Whether the marker plate clears the scene ``points`` (N, 3) [m] in the base frame (the whole frame's
+    foreground, :meth:`~twin.cell.perception.Perception.points`) with the TCP at ``T_base_tcp``, tool down
+    (:func:`marker_plate_hits`)."""
+    yaw = float(np.arctan2(T_base_tcp[1, 0], T_base_tcp[0, 0]))  # of the tool x axis, along which the plate sits
+    hits = marker_plate_hits(T_base_tcp[:2, 3], float(T_base_tcp[2, 3]), yaw, points)
+    return bool(hits[0] < MARKER_PLATE_MIN_POINTS)
+
+
+def marker_plate_hits(xy: np.ndarray, tcp_z: float, yaw: float, points: np.ndarray) -> np.ndarray:
+    """For TCP positions ``xy`` (N, 2) [m] at height ``tcp_z`` [m] (base frame), tool down with its x axis at
+    ``yaw`` [rad]: how many of ``points`` (M, 3) [m] lie in the marker plate's column (its square grown by
+    CLEARANCE) higher than its underside less CLEARANCE (N,). The straight descent keeps the plate in that
+    column, so a plate clear at the grasp is clear all the way down."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 3)
+    pts = pts[pts[:, 2] >= tcp_z + MARKER_PLATE_ABOVE_TCP - CLEARANCE]
+    xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+    if len(pts) == 0:
+        return np.zeros(len(xy), int)
+    x_dir = np.array([np.cos(yaw), np.sin(yaw)])
+    y_dir = np.array([-x_dir[1], x_dir[0]])
+    rel = pts[None, :, :2] - xy[:, None, :]  # (N, M, 2)
+    half = MARKER_PLATE_HALF + CLEARANCE
+    inside = (np.abs(rel @ x_dir - MARKER_PLATE_OFFSET) <= half) & (np.abs(rel @ y_dir) <= half)
+    return inside.sum(axis=1)
+
+
+def half_turned(T: np.ndarray) -> np.ndarray:
+    """``T`` turned half a turn about the tool axis: the same grasp for the symmetric fingers, the marker
+    plate on the other side."""
+    flipped = T.copy()
+    flipped[:3, :3] = T[:3, :3] @ rotation_about_z(np.pi)
+    return flipped
+
+
 def same_grasp(grasp: Grasp, xy: np.ndarray, closing_angle: float) -> np.ndarray:
     """Which of the finger placements at base-frame points ``xy`` (N, 2) [m], closing along ``closing_angle``
     [rad], are ``grasp`` again: within AVOID_RADIUS of it and AVOID_ANGLE of its closing direction (modulo a
@@ -185,13 +233,20 @@ class GraspPlanner:
         self.rules = dict(rules) if rules is not None else None
 
     def plan(
-        self, hm: HeightMap, cls: str, table_height: float = 0.0, avoid: Sequence[Grasp] = ()
+        self,
+        hm: HeightMap,
+        cls: str,
+        table_height: float = 0.0,
+        avoid: Sequence[Grasp] = (),
+        scene_points: np.ndarray | None = None,
     ) -> Grasp | None:
         """The best grasp of the part in ``hm``, or None when no finger placement is free and valid.
 
         ``avoid``: grasps that failed on this part (they slipped, the fingers closed on nothing, or the descent
         was blocked): a candidate in the same place with the same closing direction (:func:`same_grasp`) is taken only
         when no other is valid, so that a retry tries the part another way.
+        ``scene_points``: the whole frame's foreground (N, 3) [m], base frame: a candidate is valid only where
+        the marker plate clears it (:func:`marker_plate_hits`) with the gripper one way round or the other.
         """
         if not hm.part.any():
             return None
@@ -208,6 +263,10 @@ class GraspPlanner:
         palm = np.ones(
             (2 * int(np.ceil(PALM_HALF_JAW / hm.cell)) + 1, 2 * int(np.ceil(PALM_HALF_CLOSING / hm.cell)) + 1), np.uint8
         )
+        tall = None
+        if scene_points is not None:
+            pts = np.asarray(scene_points, dtype=float).reshape(-1, 3)
+            tall = pts[pts[:, 2] >= table_height + min(levels) + MARKER_PLATE_ABOVE_TCP - CLEARANCE]
         best_key, best = None, None
         for angle in ANGLES:
             heights = _rotate(hm.heights, angle, size, cv2.INTER_NEAREST)
@@ -231,6 +290,15 @@ class GraspPlanner:
                 key = np.round(dist / 0.002) - contact * 0.5 + widths / 0.2
                 for g in avoid:
                     key = key + AVOID_PENALTY * same_grasp(g, xy, angle)
+                if tall is not None and len(tall):
+                    yaw = gripper_yaw(angle)
+                    hits = np.minimum(
+                        marker_plate_hits(xy, table_height + z, yaw, tall),
+                        marker_plate_hits(xy, table_height + z, yaw + np.pi, tall),
+                    )
+                    key = np.where(hits < MARKER_PLATE_MIN_POINTS, key, np.inf)
+                    if not np.isfinite(key).any():
+                        continue
                 i = int(np.argmin(key))
                 if best_key is None or key[i] < best_key:
                     best_key = key[i]

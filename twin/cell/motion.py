@@ -9,12 +9,13 @@ and the lift high enough to carry a part over the bins.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from twin.cell.config import CellConfig
+from twin.cell.grasp import half_turned
 from twin.cell.layout import CellLayout
 from twin.cell.records import EpisodeObserver
 from twin.control.controller import Controller, SentMotion
@@ -24,7 +25,6 @@ from twin.control.motions import PickPlan, plan_pick, solve_or_raise
 from twin.control.safety import check_workspace
 from twin.control.trajectory import JointTrajectory, plan_cartesian_line, plan_joint_move
 from twin.errors import MotionError, SafetyLimitError, TwinError, UnreachableError
-from twin.geometry import rotation_about_z
 
 #: Joint distance [rad] to the observe pose below which the arm is already there (no move is sent).
 AT_OBSERVE = 1e-3
@@ -264,18 +264,23 @@ class CellArm:
         except UnreachableError:
             return plan.lift
 
-    def nearest_yaw(self, T: np.ndarray, q: np.ndarray) -> np.ndarray:
-        """``T`` or ``T`` turned half a turn about the tool axis (the same grasp for the symmetric gripper),
-        whichever the wrist reaches with less rotation from the tool yaw at joints ``q``."""
+    def nearest_yaw(
+        self, T: np.ndarray, q: np.ndarray, allowed: Callable[[np.ndarray], bool] | None = None
+    ) -> np.ndarray:
+        """``T`` or ``T`` turned half a turn about the tool axis (the same grasp for the symmetric fingers),
+        whichever the wrist reaches with less rotation from the tool yaw at joints ``q``; only those that are
+        ``allowed`` (e.g. the marker plate clear, :func:`twin.cell.grasp.marker_plate_clear`), UnreachableError
+        if neither is."""
         T_now = self.ik.forward(q)
-        flipped = T.copy()
-        flipped[:3, :3] = T[:3, :3] @ rotation_about_z(np.pi)
 
         def turn(Ta):
             R = T_now[:3, :3].T @ Ta[:3, :3]
             return abs(np.arctan2(R[1, 0], R[0, 0]))
 
-        return T if turn(T) <= turn(flipped) else flipped
+        options = [Ta for Ta in (T, half_turned(T)) if allowed is None or allowed(Ta)]
+        if not options:
+            raise UnreachableError("neither way round is allowed (the marker plate would meet something)")
+        return min(options, key=turn)
 
     def observe_q(self, q_from: np.ndarray) -> np.ndarray:
         """Joints [rad] of the observe pose (where the arm is out of the camera's view) nearest ``q_from``."""
