@@ -267,13 +267,11 @@ class GraspPlanner:
         if scene_points is not None:
             pts = np.asarray(scene_points, dtype=float).reshape(-1, 3)
             tall = pts[pts[:, 2] >= table_height + min(levels) + MARKER_PLATE_ABOVE_TCP - CLEARANCE]
-            # only what the plate can reach from a grasp on this map, one point per map cell and height
-            # step (a pile beside the part may give thousands of depth points)
+            # only what the plate can reach from a grasp on this map
             rows, cols = hm.heights.shape
             lo, hi = np.array(hm.origin), np.array(hm.origin) + hm.cell * np.array([cols, rows])
             reach = MARKER_PLATE_OFFSET + np.sqrt(2) * (MARKER_PLATE_HALF + CLEARANCE)
-            near = np.all((tall[:, :2] >= lo - reach) & (tall[:, :2] <= hi + reach), axis=1)
-            tall = np.unique(np.round(tall[near] / hm.cell) * hm.cell, axis=0)
+            tall = tall[np.all((tall[:, :2] >= lo - reach) & (tall[:, :2] <= hi + reach), axis=1)]
         best_key, best = None, None
         for angle in ANGLES:
             heights = _rotate(hm.heights, angle, size, cv2.INTER_NEAREST)
