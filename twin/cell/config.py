@@ -21,11 +21,11 @@ from twin.scene.catalog import part_classes
 
 #: Pick thresholds above the floor for the classes the shipped detector confuses, measured by
 #: benchmarks/bench_class_confidence.py on 300 development tables (seeds 200..499, one frame each,
-#: detections matched to the true parts at IoU 0.5) for the YOLOv5s-I shipped on 2026-12-25 (640 px, all 60
-#: epochs); each is the lowest score at which at most 0.5 % of that class's detections are another part:
-#: predicted screwdrivers 3 of 389 wrong at >= 0.6, 0 of 363 at >= 0.7. At >= 0.6: tee valves 2 of 424,
-#: valves 2 of 439 (0.7 for the weights before), six-port valves 1 of 443, flange couplings 1 of 422, elbows
-#: 0 of 385. All the wrong ones overlap another detection.
+#: detections matched to the true parts at IoU 0.5) for the YOLOv5s-I shipped on 2026-12-25 after its
+#: full-frame phase; each is the lowest score at which at most 0.5 % of that class's detections are another
+#: part: predicted screwdrivers 2 of 392 wrong at >= 0.6, 1 of 370 at >= 0.7. At >= 0.6: six-port valves 1 of
+#: 442, tee valves 1 of 425, valves 1 of 439, flange couplings 0 of 421, elbows 0 of 387. The epoch-60 weights
+#: before it needed the same (screwdrivers 3 of 389 wrong at >= 0.6, 0 of 363 at >= 0.7).
 CLASS_PICK_CONFIDENCE = {"screwdriver": 0.7}
 
 #: What the cell runs its detector on unless told otherwise (twin.detect.config.RUNTIMES): ONNX Runtime,
