@@ -141,6 +141,8 @@ class SortingCell:
         self.ik = ik or cell_ik(self.config.shoulder_lift_range)
         self.planner = GraspPlanner()
         self._failed_grasps: list[Grasp] = []  # grasps that failed this episode: a retry tries the part another way
+        self._points_of: Frame | None = None  # the frame whose foreground points _points holds
+        self._points = np.empty((0, 3))
         self.arm = CellArm(controller, self.ik, layout, self.config, self.observers, READY_QPOS)
         self.bin_fill = BinFill()
         self._stop = threading.Event()
@@ -303,7 +305,7 @@ class SortingCell:
         q = self.controller.read_joints()
         # what the marker plate beside the gripper must clear: everything in the frame up to the highest a
         # pile of parts may stand (above it: the arm, which will have moved)
-        scene = self.perception.points(look.frame)
+        scene = self._foreground(look.frame)
         scene = scene[scene[:, 2] - self.layout.table_height <= cfg.max_pile_height]
         for group, setting_aside in ((found.sure, False), (found.unsure, True)):
             for v in group:
@@ -354,7 +356,7 @@ class SortingCell:
         ``max_attempts_per_part``."""
         if not standing:
             return False
-        occupied = self.perception.occupied_xy(look.frame)
+        occupied = self._foreground(look.frame)[:, :2]
         for v in standing:
             length = max(part_info(v.detection.class_name).size)
             d = placing.push_direction(v.position, length, occupied, self.layout, self.config)
@@ -376,7 +378,15 @@ class SortingCell:
 
     def _free_spot(self, frame: Frame, exclude: np.ndarray | None = None) -> np.ndarray | None:
         """A free spot of the pick region in ``frame`` [m] (:func:`twin.cell.placing.free_spot`)."""
-        return placing.free_spot(self.perception.occupied_xy(frame), self.layout, self.config, exclude)
+        return placing.free_spot(self._foreground(frame)[:, :2], self.layout, self.config, exclude)
+
+    def _foreground(self, frame: Frame) -> np.ndarray:
+        """Base-frame points [m] (N, 3) of everything above the table in ``frame``
+        (:meth:`Perception.points`), deprojected once per frame: the choice, the free spots and the pushes
+        of one frame all use them."""
+        if self._points_of is not frame:
+            self._points_of, self._points = frame, self.perception.points(frame)
+        return self._points
 
     # ---- motion -------------------------------------------------------------------------------
 
@@ -414,7 +424,8 @@ class SortingCell:
             frame, t_capture = self._capture()
             ctrl.wait_until_clock(t_capture + self._perception_allowance())
             rec.gripper_checks += 1
-            points = self.perception.points(dataclasses.replace(frame, segmentation=None))
+            frame = dataclasses.replace(frame, segmentation=None)
+            points = self._foreground(frame)
             T_tcp, opening = ctrl.read_tcp_pose(), ctrl.read_gripper()
             if not is_caught(points, T_tcp, opening):
                 return True
@@ -610,7 +621,7 @@ class SortingCell:
     def _check_held(self, attempt: Attempt, pick: PickRecord) -> tuple[str | None, Look]:
         """The frame over the bins: which part the fingers hold (:func:`choice.held_class`), and the look."""
         over_bin = self._look(attempt.record)
-        occupied = self.perception.occupied_xy(over_bin.frame)
+        occupied = self._foreground(over_bin.frame)[:, :2]
         held, pick.note = choice.held_class(
             attempt.chosen.view, attempt.look.views, over_bin.views, self.config, occupied
         )
