@@ -17,9 +17,10 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from twin.cli import main
-from twin.data.bop import export_bop, rasterize
+from twin.data.bop import export_bop
 from twin.data.config import DatasetConfig
 from twin.data.generate import generate_dataset
+from twin.data.silhouette import rasterize
 from twin.errors import ConfigError, OutputError
 from twin.scene.catalog import PART_CLASSES, part_info
 
@@ -188,7 +189,7 @@ def test_poses_put_the_models_where_the_renderer_drew_the_parts(dataset: Path, b
 
 
 def test_masks_and_gt_info_agree_with_the_renderer(dataset: Path, bop: Path) -> None:
-    occluded = 0
+    occluded = cut = 0
     for gt in twin_gt(dataset):
         folder = bop / gt["split"] / f"{gt['scene']:06d}"
         im = gt["index"]
@@ -209,13 +210,16 @@ def test_masks_and_gt_info_agree_with_the_renderer(dataset: Path, bop: Path) -> 
                 continue
             x, y, w, h = inst["bbox_xywh"]
             assert info["bbox_visib"] == [x, y, w - 1, h - 1]  # BOP's calc_2d_bbox: w = x_max - x_min
+            # twin's visible fraction is BOP's, the border hiding as much as an occluder
+            assert info["visib_fract"] == pytest.approx(inst["visible_fraction"], abs=0.01)
             if not inst["truncated"]:
                 # the rasterised model and the renderer's alone pass count the same silhouette
                 assert info["px_count_all"] == full.sum()
                 assert info["px_count_all"] == pytest.approx(inst["alone_pixels"], rel=0.01, abs=3)
-                assert info["visib_fract"] == pytest.approx(inst["visible_fraction"], abs=0.01)
                 occluded += inst["visible_fraction"] < 0.95
-    assert occluded >= 2
+            else:
+                cut += inst["in_frame_fraction"] < 0.95
+    assert occluded >= 2 and cut >= 1
 
 
 def test_rasterize_covers_the_pixel_centres_inside_the_triangles() -> None:

@@ -26,6 +26,7 @@ from twin.data.generate import generate_dataset
 from twin.data.labels import labelling_decision, mask_boxes, parse_yolo_line, yolo_line
 from twin.data.splits import assign_splits, split_counts
 from twin.errors import ConfigError, OutputError, SceneError
+from twin.scene.catalog import part_info
 
 NUM, SEED = 12, 3
 
@@ -227,6 +228,51 @@ def test_alone_pixels_equal_each_instance_rendered_by_itself() -> None:
         assert occluded >= 1  # a pile hides something
     finally:
         renderer.close()
+
+
+def test_a_part_mostly_outside_the_image_counts_as_hidden() -> None:
+    """A flange coupling alone on the table, its centre moved from the image's middle onto its top border
+    (the far edge of the table; the bins stand at the side borders) and then past it: the share of its
+    silhouette in the frame falls from 1 to about a half to under the rule's 0.15, and the last is left
+    unlabelled although it shows more than min_pixels (the border hides it as an occluder would)."""
+    from twin.data.render import DatasetRenderer
+    from twin.scene.randomize import RandomizationConfig
+
+    config = DatasetConfig(num=40, seed=1, randomization=RandomizationConfig(camera=False, distractors=False))
+    renderer = DatasetRenderer(config)
+    try:
+        for scene in range(10):
+            layout_ = renderer.layout_scene(scene)
+            if "flange_coupling" in layout_["classes"]:
+                break
+        else:
+            pytest.fail("no flange coupling among the first 10 scenes")
+        k = layout_["classes"].index("flange_coupling")
+        pool_index = layout_["pool_instances"][k]
+        T_part = renderer.sim.part_pose(pool_index)  # as it came to rest
+        renderer._park_all()  # everything out of view and hidden, but this part
+        renderer._activate(renderer.part_bodies[pool_index], True)
+        K, T_base_camera = renderer.intrinsics.K, renderer.camera.T_base_camera
+        diameter_px = K[1, 1] * max(part_info("flange_coupling").size) / T_base_camera[2, 3]
+
+        def placed_at(v: float) -> dict:
+            ray = T_base_camera[:3, :3] @ np.linalg.solve(K, [K[0, 2], v, 1.0])
+            origin = T_base_camera[:3, 3]
+            T = T_part.copy()
+            T[:3, 3] = origin + ray * (T[2, 3] - origin[2]) / ray[2]
+            renderer.sim.set_part_pose(pool_index, T)
+            return renderer._render_view(layout_, 0, 0).gt["instances"][k]
+
+        middle, border, beyond = placed_at(K[1, 2]), placed_at(0.0), placed_at(-0.4 * diameter_px)
+    finally:
+        renderer.close()
+    assert middle["in_frame_fraction"] == 1.0 and middle["visible_fraction"] == pytest.approx(1.0)
+    assert middle["labelled"] and not middle["truncated"]
+    assert border["truncated"] and 0.35 < border["in_frame_fraction"] < 0.65
+    assert border["visible_fraction"] == pytest.approx(border["in_frame_fraction"], abs=1e-6)  # nothing in front
+    assert border["labelled"]
+    assert beyond["visible_pixels"] >= config.min_pixels and beyond["in_frame_fraction"] < config.min_visible_fraction
+    assert not beyond["labelled"] and beyond["reason"] == "less than 0.15 visible, the rest outside the image"
 
 
 def test_label_helpers() -> None:

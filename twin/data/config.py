@@ -11,7 +11,8 @@ from twin.scene.catalog import SHIPPED_CLASSES, check_class, part_classes
 from twin.scene.randomize import RandomizationConfig
 
 #: Version of the file layout and of the generator; a folder of another version is a different dataset.
-FORMAT_VERSION = 2
+#: 3: visible_fraction counts the part of a silhouette outside the image as hidden (in_frame_fraction).
+FORMAT_VERSION = 3
 SPLITS: tuple[str, ...] = ("train", "val", "test")
 IMAGE_FORMATS: tuple[str, ...] = ("png", "jpg")
 #: JPEG quality of jpg datasets.
@@ -30,8 +31,8 @@ class DatasetConfig:
         names: Class names by class id: the active part catalog's (twin.scene.catalog); given, they must be it.
         views_per_scene: Images rendered of one settled pile, each under its own lights, textures,
             materials, camera jitter and sensor effects (physics runs once per scene).
-        min_visible_fraction: Instances less visible than this (visible pixels / pixels of the
-            instance rendered alone) are not labelled.
+        min_visible_fraction: Instances less visible than this (the share of the whole silhouette that
+            shows: neither hidden by others nor outside the image; twin.data.labels) are not labelled.
         min_pixels: Instances with fewer visible pixels are not labelled.
         min_box_side: Instances whose visible box is narrower or lower than this [px] are not labelled.
         depth: Also write 16-bit depth PNGs [mm].

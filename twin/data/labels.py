@@ -2,9 +2,11 @@
 
 Rule (documented in docs/dataset.md): an instance is labelled when
 ``visible_pixels >= min_pixels``, ``visible_fraction >= min_visible_fraction`` and both sides of its
-visible box are >= ``min_box_side`` pixels. ``visible_fraction`` = visible pixels / pixels of the same
-instance rendered alone (nothing in front of it) at the same pose and camera, both counted inside the
-image: it measures occlusion. Cropping by the image border is reported separately (``truncated``).
+visible box are >= ``min_box_side`` pixels. ``visible_fraction`` = the share of the instance's whole
+silhouette that can be seen: visible pixels / pixels of the same instance rendered alone (nothing in front
+of it) at the same pose and camera, times ``in_frame_fraction``, the share of that silhouette inside the
+image (twin.data.silhouette; 1 for an instance wholly in view). A part mostly outside the frame is as hidden
+as one mostly behind others; this is BOP's visib_fract. ``truncated`` flags a box that touches the border.
 Unlabelled instances are dropped from the YOLO and COCO files alike and kept in the per-image ground
 truth with ``labelled: false`` and the reason.
 
@@ -55,14 +57,22 @@ def labelling_decision(
     min_pixels: int,
     min_visible_fraction: float,
     min_box_side: int,
+    in_frame_fraction: float = 1.0,
 ) -> tuple[bool, str | None, float]:
-    """(labelled, reason when not, visible fraction) for one instance under the labelling rule."""
-    fraction = pixels / alone_pixels if alone_pixels > 0 else 0.0
+    """(labelled, reason when not, visible fraction) for one instance under the labelling rule.
+
+    ``alone_pixels`` and ``pixels`` are counted inside the image; ``in_frame_fraction`` is the share of
+    the instance's silhouette that lies inside it (so the visible fraction counts the border as hiding).
+    """
+    unoccluded = pixels / alone_pixels if alone_pixels > 0 else 0.0
+    fraction = unoccluded * in_frame_fraction
     if bbox_xywh is None or pixels == 0:
         return False, "not visible", fraction
     if pixels < min_pixels:
         return False, f"fewer than {min_pixels} visible pixels", fraction
     if fraction < min_visible_fraction:
+        if unoccluded >= min_visible_fraction:
+            return False, f"less than {min_visible_fraction:g} visible, the rest outside the image", fraction
         return False, f"less than {min_visible_fraction:g} visible", fraction
     if min(bbox_xywh[2], bbox_xywh[3]) < min_box_side:
         return False, f"box side under {min_box_side} px", fraction

@@ -16,6 +16,7 @@ import numpy as np
 
 from twin.data.config import DatasetConfig
 from twin.data.labels import labelling_decision, mask_boxes, yolo_line
+from twin.data.silhouette import part_model, silhouette
 from twin.errors import AssetError
 from twin.geometry import invert, mat_to_quat
 from twin.scene.catalog import part_info
@@ -287,10 +288,11 @@ class DatasetRenderer:
         seg = lut[seg_pool]
         boxes = mask_boxes(seg, len(instances))
         alone = self._alone_pixels(instances, [b.pixels for b in boxes])
+        in_frame = self._in_frame_fractions(instances, [b.pixels for b in boxes])
         T_base_camera = self.camera.T_base_camera
         w, h = self.intrinsics.width, self.intrinsics.height
         records, lines = [], []
-        for k, (pool_index, box, alone_px) in enumerate(zip(instances, boxes, alone, strict=True)):
+        for k, (pool_index, box, alone_px, inside) in enumerate(zip(instances, boxes, alone, in_frame, strict=True)):
             cls = self.pool[pool_index]
             class_id = part_info(cls).class_id
             labelled, reason, fraction = labelling_decision(
@@ -300,6 +302,7 @@ class DatasetRenderer:
                 min_pixels=cfg.min_pixels,
                 min_visible_fraction=cfg.min_visible_fraction,
                 min_box_side=cfg.min_box_side,
+                in_frame_fraction=inside,
             )
             bbox = box.bbox_xywh
             truncated = bbox is not None and (
@@ -318,6 +321,7 @@ class DatasetRenderer:
                     "visible_pixels": box.pixels,
                     "alone_pixels": int(alone_px),
                     "visible_fraction": round(float(fraction), 6),
+                    "in_frame_fraction": round(float(inside), 6),
                     "truncated": bool(truncated),
                     "labelled": labelled,
                     "reason": reason,
@@ -398,6 +402,30 @@ class DatasetRenderer:
             for k in group:
                 out[k] = int(counts[instances[k] + 1])
         self.last_alone_passes = len(passes)
+        return out
+
+    def _in_frame_fractions(self, instances: Sequence[int], pixels: Sequence[int]) -> list[float]:
+        """Share of each visible scene instance's silhouette that lies inside the image (1.0 for invisible ones).
+
+        An instance whose geoms' screen boxes stay inside the image lies wholly in it; the others have their
+        visual surface rasterised at their pose on a canvas reaching beyond the border
+        (:func:`twin.data.silhouette.silhouette`; it matches the renderer's pixels to under 1 %).
+        """
+        out = [1.0] * len(instances)
+        w, h = self.intrinsics.width, self.intrinsics.height
+        T_camera_base = invert(self.camera.T_base_camera)
+        for k, pool_index in enumerate(instances):
+            if pixels[k] == 0:
+                continue
+            boxes, _ = self._geom_screen_boxes(self.part_bodies[pool_index].visual_geoms)
+            # pixel centres lie at 0 .. w - 1 (OpenCV's convention, that of K)
+            if boxes[:, :2].min() >= 0 and boxes[:, 2].max() <= w - 1 and boxes[:, 3].max() <= h - 1:
+                continue
+            T_camera_part = T_camera_base @ self.sim.part_pose(pool_index)
+            sil = silhouette(part_model(self.pool[pool_index]), self.intrinsics.K, T_camera_part, w, h)
+            total = int(sil.mask.sum())
+            if total:
+                out[k] = min(1.0, float(sil.in_image(w, h).sum()) / total)
         return out
 
     def _geom_screen_boxes(self, geoms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
