@@ -1,11 +1,16 @@
-"""A part standing on end with no free grasp: recognised, a free direction found, and pushed over."""
+"""A part with no free grasp: standing on end, recognised, a free direction found, and pushed over; lying
+hemmed in by its neighbours, slid clear of them."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
+from scipy.spatial.distance import cdist
 
 from twin.calib.convert import DepthConverter
+from twin.cell import placing
 from twin.cell.choice import stands_up
 from twin.cell.config import CellConfig
 from twin.cell.episode import SortingCell
@@ -93,3 +98,80 @@ def test_a_standing_screwdriver_is_pushed_over_and_lies_on_the_table(standing_sc
         assert layout.in_pick_region(after[:2, 3])  # still on the pick region, where the camera sees it
         assert float((after[:2, 3] - p[:2]) @ d) > 0  # fell the way it was pushed
         assert ctrl.read_gripper() > 0.08  # the fingers open again
+
+
+def _box_cells(centre: np.ndarray, half: tuple[float, float], step: float = 0.004) -> np.ndarray:
+    xs = np.arange(-half[0], half[0] + 1e-9, step)
+    ys = np.arange(-half[1], half[1] + 1e-9, step)
+    return centre[:2] + np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+
+
+def test_a_part_hemmed_in_at_its_sides_slides_along_them_until_it_has_room_for_a_finger() -> None:
+    layout, cfg = sim_layout(), CellConfig()
+    x0, x1, y0, y1 = layout.pick_region
+    p = np.array([(x0 + x1) / 2 + 0.03, (y0 + y1) / 2, 0.03])
+    part = _box_cells(p, (0.04, 0.012))  # lying along x, 80 x 24 mm
+    # neighbours 8 mm off both long sides, a little longer than the part: no finger fits beside it
+    sides = np.vstack([_box_cells(p + [0, 0.032, 0], (0.05, 0.012)), _box_cells(p - [0, 0.032, 0], (0.05, 0.012))])
+    nudge = placing.nudge_direction(p, part, np.vstack([part, sides]), layout, cfg)
+    assert nudge is not None
+    d = nudge.direction
+    assert d[0] < -0.99  # along the neighbours, towards the middle of the pick region
+    # the shortest slide after which the part keeps a finger's room from them (about 0.103 m: to the 10 mm)
+    assert nudge.slide == pytest.approx(0.11)
+    moved = part + nudge.slide * d
+    assert cdist(moved, sides).min() >= placing.NUDGE_CLEARANCE
+    assert cdist(part + (nudge.slide - placing.NUDGE_STEP) * d, sides).min() < placing.NUDGE_CLEARANCE
+    # the fingers go down behind the part's back edge, clear of everything, and travel through to the slide
+    start = p[:2] - nudge.start_back * d
+    assert cdist([start], np.vstack([part, sides])).min() >= placing.NUDGE_START - placing.NUDGE_GAP
+    assert nudge.travel == pytest.approx(nudge.slide + placing.NUDGE_START - placing.NUDGE_GAP)
+    # a neighbour across one end, with room for the fingers between: they push the part out of the other end
+    end = _box_cells(p - [0.095, 0, 0], (0.01, 0.05))
+    nudge = placing.nudge_direction(p, part, np.vstack([part, sides, end]), layout, cfg)
+    assert nudge is not None and nudge.direction[0] > 0.99
+    # neighbours across both ends: it would run into one or the other before it had room
+    other_end = _box_cells(p + [0.095, 0, 0], (0.01, 0.05))
+    assert placing.nudge_direction(p, part, np.vstack([part, sides, end, other_end]), layout, cfg) is None
+    # nothing near it: a push would not help
+    assert placing.nudge_direction(p, part, part, layout, cfg) is None
+    # near the pick region's edge the part is never slid off it
+    q = np.array([x0 + 0.05, (y0 + y1) / 2, 0.03])
+    foot = _box_cells(q, (0.012, 0.04))  # lying along y, hemmed in at its sides (x)
+    walls = np.vstack([_box_cells(q + [0.032, 0, 0], (0.012, 0.05)), _box_cells(q - [0.032, 0, 0], (0.012, 0.05))])
+    nudge = placing.nudge_direction(q, foot, np.vstack([foot, walls]), layout, cfg)
+    if nudge is not None:
+        moved = foot + nudge.slide * nudge.direction
+        assert all(layout.in_pick_region(c) for c in (moved.min(axis=0), moved.max(axis=0)))
+
+
+def test_a_flange_coupling_between_two_others_is_slid_out_from_between_them() -> None:
+    """Three flange couplings in a row along y, 8 mm apart: the middle one has no room for a finger at its
+    sides. The cell slides it along x until it has, and it stays flat on the table; its neighbours stay put."""
+    layout = sim_layout()
+    sim = SimCell.build(["flange_coupling"] * 3, seed=0)
+    x0, x1, y0, y1 = layout.pick_region
+    centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    pitch = part_info("flange_coupling").size[0] + 0.008
+    for k, dy in enumerate((0.0, pitch, -pitch)):
+        sim.set_part_pose(k, make_transform(np.eye(3), [centre[0], centre[1] + dy, layout.table_height + 0.03]))
+    sim.settle()
+    before = [sim.part_pose(k) for k in range(3)]
+    with SimController(sim=sim) as ctrl, SimCamera(sim) as cam:
+        perception = Perception(DepthConverter(cam.intrinsics.K, cam.T_base_camera), layout.table_height)
+        cell = SortingCell(ctrl, cam, None, perception, layout)
+        frame = cam.capture()
+        assert frame.segmentation is not None
+        points = perception.points(frame)
+        mine = perception.points(dataclasses.replace(frame, depth=np.where(frame.segmentation == 1, frame.depth, 0)))
+        p = np.r_[before[0][:2, 3], float(mine[:, 2].max())]
+        nudge = placing.nudge_direction(p, mine[:, :2], points[:, :2], layout, cell.config)
+        assert nudge is not None and abs(nudge.direction[0]) > 0.99  # out along x, not into a neighbour
+        assert cell.arm.nudge(nudge, float(p[2]))
+        ctrl.advance(1.0)
+        after = [sim.part_pose(k) for k in range(3)]
+    moved = after[0][:2, 3] - before[0][:2, 3]
+    assert float(moved @ nudge.direction) > 0.8 * nudge.slide  # slid about as far as planned, the way planned
+    assert abs(after[0][2, 3] - before[0][2, 3]) < 0.005  # still lying flat
+    for k in (1, 2):
+        assert np.linalg.norm(after[k][:2, 3] - before[k][:2, 3]) < 0.01

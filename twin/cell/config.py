@@ -113,6 +113,10 @@ class CellConfig:
         topple_height: Height of the push as a fraction (0, 1] of the standing part's top above the table (above
             its centre of mass, so it tips instead of sliding).
         topple_push: Distance [m] the fingers travel past the part's centre.
+        nudge_hemmed: Whether [true/false] to slide a lying part that has no free grasp clear of its
+            neighbours (:func:`twin.cell.placing.nudge_direction`) when nothing else can be picked, instead
+            of leaving it on the table.
+        nudge_max: Longest slide [m] of such a part across the table.
         perception_time: Time [s] from a frame's capture until its detections are ready on the cell's computer,
             allowed on the clock of a backend that stands still while the host computes (the synchronous
             simulation; other clocks run on by themselves), and the time the loop plans with when it takes
@@ -182,6 +186,8 @@ class CellConfig:
     topple_start: float = 0.05
     topple_height: float = 0.6
     topple_push: float = 0.06
+    nudge_hemmed: bool = True
+    nudge_max: float = 0.12
     perception_time: float = 0.25
     # when a motion has arrived, is blocked, or failed
     blocked_after: float = 0.6
@@ -321,6 +327,8 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "topple_start": _POSITIVE,
     "topple_height": (lambda v: 0 < v <= 1, "a fraction in (0, 1]"),
     "topple_push": _NOT_NEGATIVE,
+    "nudge_hemmed": (lambda v: isinstance(v, bool), "true or false"),
+    "nudge_max": _POSITIVE,
     "perception_time": _NOT_NEGATIVE,
     "blocked_after": _POSITIVE,
     "motion_timeout": _POSITIVE,

@@ -185,7 +185,7 @@ class SortingCell:
                 timer.enter("perception")
                 look, self._next_look = self._next_look or self._look(rec), None
                 self.controller.wait_until_clock(look.ready_at)  # the detections are ready from here on
-                chosen, left, standing = self._choose(look, failed, set_aside)
+                chosen, left, standing, hemmed = self._choose(look, failed, set_aside)
                 if chosen is None and not looked_again and not self.arm.at_observe():
                     # over a bin row the arm may still hide a corner of the table: look once more from
                     # the observe pose before ending
@@ -195,6 +195,8 @@ class SortingCell:
                     continue
                 looked_again = False
                 if chosen is None and self._push_over(standing, look, failed, rec):
+                    continue
+                if chosen is None and self._nudge(hemmed, look, failed, rec):
                     continue
                 if chosen is None:
                     rec.left = left
@@ -290,9 +292,10 @@ class SortingCell:
 
     def _choose(
         self, look: Look, failed: SpotCounter, set_aside: SpotCounter
-    ) -> tuple[Choice | None, list[dict], list[PartView]]:
-        """The part to handle next, or None; the reasons the parts not chosen cannot be handled now; and the
-        parts among them that stand on end with no free grasp (``topple_standing``: to push over).
+    ) -> tuple[Choice | None, list[dict], list[PartView], list[PartView]]:
+        """The part to handle next, or None; the reasons the parts not chosen cannot be handled now; the
+        parts among them that stand on end with no free grasp (``topple_standing``: to push over); and those
+        that lie with no free grasp (``nudge_hemmed``: to slide away from their neighbours).
 
         Confident parts go to their bins. Only when none of them can be picked are unsure ones set
         aside: picked and put down alone on a free spot of the table, where the next frame sees them
@@ -300,6 +303,7 @@ class SortingCell:
         """
         cfg = self.config
         standing: list[PartView] = []
+        hemmed: list[PartView] = []
         found = choice.candidates(look.views, failed, set_aside, cfg)
         left = list(found.left)
         q = self.controller.read_joints()
@@ -323,6 +327,8 @@ class SortingCell:
                     left.append(left_entry(v, "standing on end, no free grasp" if stands else "no free grasp"))
                     if stands:
                         standing.append(v)
+                    elif cfg.nudge_hemmed:
+                        hemmed.append(v)
                     continue
                 spot = None
                 if setting_aside:
@@ -346,8 +352,8 @@ class SortingCell:
                 except UnreachableError as exc:
                     left.append(left_entry(v, f"unreachable: {exc}"))
                     continue
-                return Choice(v, grasp, plan, spot), left, standing
-        return None, left, standing
+                return Choice(v, grasp, plan, spot), left, standing, hemmed
+        return None, left, standing, hemmed
 
     def _push_over(self, standing: list[PartView], look: Look, failed: SpotCounter, rec: EpisodeRecord) -> bool:
         """Push over the first of the ``standing`` parts of ``look`` (on end, no free grasp: :meth:`_choose`)
@@ -369,6 +375,35 @@ class SortingCell:
                 continue
             failed.add(v.position)
             rec.toppled += 1
+            self._next_look = None
+            if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
+                self._timer.enter("observe")
+                self.arm.move_to_observe()
+            return True
+        return False
+
+    def _nudge(self, hemmed: list[PartView], look: Look, failed: SpotCounter, rec: EpisodeRecord) -> bool:
+        """Slide the first of the ``hemmed`` parts of ``look`` (lying, no free grasp: :meth:`_choose`) that has
+        a free way to go ``nudge_distance`` away from its neighbours; whether one was pushed. Like a push
+        over, it counts as a failed attempt at the part's spot, so a part that cannot be freed is left after
+        ``max_attempts_per_part``."""
+        if not hemmed:
+            return False
+        occupied = self._foreground(look.frame)[:, :2]
+        for v in hemmed:
+            assert v.height_map is not None  # choice.screen_views keeps only views with a height map
+            hm = v.height_map
+            footprint = hm.to_base_xy(*np.nonzero(hm.part))
+            nudge = placing.nudge_direction(v.position, footprint, occupied, self.layout, self.config)
+            if nudge is None:
+                continue
+            self._timer.enter("recovery")
+            try:
+                self.arm.nudge(nudge, float(v.position[2]))
+            except UnreachableError:
+                continue
+            failed.add(v.position)
+            rec.nudged += 1
             self._next_look = None
             if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
                 self._timer.enter("observe")

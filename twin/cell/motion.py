@@ -15,8 +15,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from twin.cell.config import CellConfig
-from twin.cell.grasp import half_turned
+from twin.cell.grasp import TIP_BELOW_TCP, half_turned
 from twin.cell.layout import CellLayout
+from twin.cell.placing import NUDGE_TIP_ABOVE_TABLE, Nudge
 from twin.cell.records import EpisodeObserver
 from twin.control.controller import Controller, SentMotion
 from twin.control.ik import ArmIK, top_down_pose
@@ -362,20 +363,36 @@ class CellArm:
 
     def push_over(self, position: np.ndarray, direction: np.ndarray, top: float) -> bool:
         """Push over a part standing at ``position`` [m] whose top is at height ``top`` [m] (base frame) in
-        the horizontal unit ``direction`` (:func:`twin.cell.placing.push_direction`): close the fingers (a
-        compact pusher), go down ``topple_start`` before the part to ``topple_height`` of its height above
-        the table, move straight through it to ``topple_push`` past its centre, rise straight up and open.
-        False if the way down was blocked (the arm backed off; nothing was pushed); UnreachableError, before
-        anything moves, where the push cannot be reached."""
+        the horizontal unit ``direction`` (:func:`twin.cell.placing.push_direction`): go down ``topple_start``
+        before the part to ``topple_height`` of its height above the table and move straight through it to
+        ``topple_push`` past its centre (:meth:`push`)."""
+        cfg = self.config
+        z = self.layout.table_height + cfg.topple_height * (top - self.layout.table_height)
+        return self.push(position, direction, cfg.topple_start, cfg.topple_start + cfg.topple_push, z, top)
+
+    def nudge(self, nudge: Nudge, top: float) -> bool:
+        """Slide a lying part whose top is at height ``top`` [m] across the table
+        (:func:`twin.cell.placing.nudge_direction`): the fingers push at half its height, their tips at least
+        NUDGE_TIP_ABOVE_TABLE above the table (:meth:`push`)."""
+        table = self.layout.table_height
+        z = max(table + 0.5 * (top - table), table + TIP_BELOW_TCP + NUDGE_TIP_ABOVE_TABLE)
+        return self.push(nudge.position, nudge.direction, nudge.start_back, nudge.travel, z, max(top, z))
+
+    def push(
+        self, position: np.ndarray, direction: np.ndarray, start_back: float, travel: float, z: float, top: float
+    ) -> bool:
+        """Push what stands or lies at ``position`` [m] (top at height ``top`` [m], base frame) along the
+        horizontal unit ``direction``: close the fingers (a compact pusher), go down ``start_back`` [m] behind
+        ``position`` to TCP height ``z`` [m], move straight ``travel`` [m] along ``direction``, rise straight
+        up and open. False if the way down was blocked (the arm backed off; nothing was pushed);
+        UnreachableError, before anything moves, where the push cannot be reached."""
         cfg, ctrl, lim = self.config, self.controller, self.controller.limits
         d = np.r_[np.asarray(direction, dtype=float)[:2], 0.0]
         p = np.r_[np.asarray(position, dtype=float)[:2], 0.0]
-        table = self.layout.table_height
-        z = table + cfg.topple_height * (top - table)
         q = ctrl.read_joints()
         # closed, the fingers are a square block: any yaw pushes alike, so the one nearest the wrist's
         yaw = float(np.arctan2(d[1], d[0]))
-        T_start = self.nearest_yaw(top_down_pose(p - d * cfg.topple_start + [0, 0, z], yaw), q)
+        T_start = self.nearest_yaw(top_down_pose(p - d * start_back + [0, 0, z], yaw), q)
         plan = plan_pick(
             self.ik,
             q,
@@ -386,7 +403,7 @@ class CellArm:
             tcp_speed=cfg.tcp_speed,
         )
         T_end = T_start.copy()
-        T_end[:3, 3] += d * (cfg.topple_start + cfg.topple_push)
+        T_end[:3, 3] += d * travel
         line = {"speed": cfg.back_off_speed, "tcp_speed": cfg.tcp_speed, "dt": lim.command_period}
         # planned before anything moves: an UnreachableError leaves the arm where it is
         push = plan_cartesian_line(self.ik, T_start, T_end, plan.descend.end, lim.qd_max, lim.qdd_max, **line)

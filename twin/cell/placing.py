@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from twin.cell.config import CellConfig
 from twin.cell.layout import Bin, CellLayout
@@ -256,4 +257,96 @@ def push_direction(
         key = (in_fall, -float(d @ towards_middle))
         if best is None or key < best[0]:
             best = (key, d)
+    return None if best is None else best[1]
+
+
+#: A lying part with no free grasp is slid until its footprint keeps NUDGE_CLEARANCE [m] from every other point
+#: above the table (room for a finger beside it), at most ``nudge_max``, in steps of NUDGE_STEP [m], its footprint
+#: passing no closer than NUDGE_CONTACT [m] to another point on the way; the closed fingers (a block about
+#: 24 mm across) go down NUDGE_START [m] behind its back edge, on a spot with no point within
+#: NUDGE_START - NUDGE_GAP of it.
+NUDGE_CLEARANCE = 0.015
+NUDGE_CONTACT = 0.004
+NUDGE_STEP = 0.01
+NUDGE_START = 0.025
+NUDGE_GAP = 0.005
+#: The finger tips stay at least this high [m] above the table while they push (a low part is pushed low).
+NUDGE_TIP_ABOVE_TABLE = 0.004
+#: Points within this distance [m] of the part's footprint cells are the part's own.
+OWN_POINT_RADIUS = 0.006
+
+
+@dataclass(frozen=True)
+class Nudge:
+    """A push that slides a lying part across the table: the closed fingers go down ``start_back`` [m]
+    behind its centre ``position`` (base frame [m]) and travel ``travel`` [m] along the horizontal unit
+    ``direction``, which slides the part ``slide`` [m]."""
+
+    position: np.ndarray
+    direction: np.ndarray
+    start_back: float
+    travel: float
+    slide: float
+
+
+def nudge_direction(
+    position: np.ndarray,
+    footprint_xy: np.ndarray,
+    occupied_xy: np.ndarray,
+    layout: CellLayout,
+    config: CellConfig,
+) -> Nudge | None:
+    """How to slide a lying part hemmed in by its neighbours into free table, or None when no way will do.
+
+    ``footprint_xy`` (M, 2) [m] are the part's cells seen from above (its height map), ``occupied_xy``
+    (N, 2) [m] every foreground point above the table, the part's own among them. Along each of
+    PUSH_DIRECTIONS the slide is the shortest (in NUDGE_STEP, up to ``config.nudge_max``) after which the
+    footprint keeps NUDGE_CLEARANCE from every other point; the way must keep NUDGE_CONTACT from them and the
+    moved footprint stay in the pick region, and the spot where the fingers go down must be free. A part
+    lying beside another is so slid along it until it is past. Of the directions that will do, the one with
+    the shortest slide (the least disturbance), among equals the one towards the middle of the pick region.
+    """
+    p = np.asarray(position, dtype=float)
+    foot = np.asarray(footprint_xy, dtype=float).reshape(-1, 2)
+    pts = np.asarray(occupied_xy, dtype=float).reshape(-1, 2)
+    if len(foot) == 0:
+        return None
+    if len(pts):
+        own_d, _ = cKDTree(foot).query(pts, distance_upper_bound=OWN_POINT_RADIUS)
+        others = pts[~np.isfinite(own_d)]
+    else:
+        others = pts
+    if len(others) == 0:
+        return None  # nothing hems it in: its grasp is blocked by something a push does not change
+    tree = cKDTree(others)
+    x0, x1, y0, y1 = layout.pick_region
+    middle = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    towards_middle = (middle - p[:2]) / max(float(np.linalg.norm(middle - p[:2])), 1e-9)
+    rel = foot - p[:2]
+    steps = np.arange(NUDGE_STEP, config.nudge_max + 1e-9, NUDGE_STEP)
+    best: tuple[tuple[float, float], Nudge] | None = None
+    for k in range(PUSH_DIRECTIONS):
+        a = 2 * np.pi * k / PUSH_DIRECTIONS
+        d = np.array([np.cos(a), np.sin(a)])
+        start_back = float(np.max(-(rel @ d))) + NUDGE_START
+        start = p[:2] - d * start_back
+        if not layout.in_pick_region(start) or np.min(np.linalg.norm(pts - start, axis=1)) < NUDGE_START - NUDGE_GAP:
+            continue
+        slide = None
+        for t in steps:
+            moved = foot + t * d
+            lo, hi = moved.min(axis=0), moved.max(axis=0)
+            corners = (lo, hi, np.array([lo[0], hi[1]]), np.array([hi[0], lo[1]]))  # its box (bins are boxes)
+            gap, _ = tree.query(moved, distance_upper_bound=NUDGE_CLEARANCE)
+            if np.min(gap) < NUDGE_CONTACT or not all(layout.in_pick_region(c) for c in corners):
+                break  # it would run into a neighbour or off the pick region on the way
+            if not np.isfinite(gap).any():
+                slide = float(t)
+                break
+        if slide is None:
+            continue
+        key = (slide, -float(d @ towards_middle))
+        if best is None or key < best[0]:
+            travel = NUDGE_START - NUDGE_GAP + slide  # to the part's back edge, then the slide
+            best = (key, Nudge(p.copy(), d, start_back, travel, slide))
     return None if best is None else best[1]

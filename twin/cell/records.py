@@ -134,6 +134,7 @@ class EpisodeRecord:
         gripper_checks: Frames taken at the check pose to look for a part caught on the gripper.
         caught: Checks that found one.
         toppled: Parts standing on end that were pushed over (they had no free grasp standing).
+        nudged: Lying parts with no free grasp that were slid away from their neighbours.
         perception_time: The time [s] the loop allowed on the cell's clock for each frame's detections when
             that clock stands still while the host computes (the synchronous simulation), else 0.
     """
@@ -152,6 +153,7 @@ class EpisodeRecord:
     gripper_checks: int = 0
     caught: int = 0
     toppled: int = 0
+    nudged: int = 0
 
     @property
     def placed(self) -> int:
@@ -175,6 +177,7 @@ class EpisodeRecord:
             "gripper_checks": self.gripper_checks,
             "caught": self.caught,
             "toppled": self.toppled,
+            "nudged": self.nudged,
         }
 
 

@@ -99,6 +99,7 @@ def summarise(records: list[EpisodeRecord], truths: list[EpisodeTruth] | None = 
         "gripper_checks": sum(r.gripper_checks for r in records),
         "caught_on_gripper": sum(r.caught for r in records),
         "pushed_over": sum(r.toppled for r in records),
+        "nudged": sum(r.nudged for r in records),
         "timeline": _timeline(records),
     }
     if truths:
@@ -205,6 +206,8 @@ def format_summary(summary: dict) -> str:
         lines.append(f"  parts found caught on the gripper: {s['caught_on_gripper']} (of {s['gripper_checks']} checks)")
     if s.get("pushed_over"):
         lines.append(f"  standing parts pushed over: {s['pushed_over']}")
+    if s.get("nudged"):
+        lines.append(f"  hemmed-in parts slid free: {s['nudged']}")
     if s["left_on_table_by_reason"]:
         lines.append("  left on the table: " + ", ".join(f"{k} x{v}" for k, v in s["left_on_table_by_reason"].items()))
     lines.append("  stopped: " + ", ".join(f"{k} x{v}" if v > 1 else k for k, v in s["stop_reasons"].items()))
