@@ -21,12 +21,12 @@ from twin.scene.catalog import part_classes
 
 #: Pick thresholds above the floor for the classes the shipped detector confuses, measured by
 #: benchmarks/bench_class_confidence.py on 300 development tables (seeds 200..499, one frame each,
-#: detections matched to the true parts at IoU 0.5) for the YOLOv5s-I shipped on 2026-12-25 after its
-#: full-frame phase; each is the lowest score at which at most 0.5 % of that class's detections are another
-#: part: predicted screwdrivers 2 of 392 wrong at >= 0.6, 1 of 370 at >= 0.7. At >= 0.6: six-port valves 1 of
-#: 442, tee valves 1 of 425, valves 1 of 439, flange couplings 0 of 421, elbows 0 of 387. The epoch-60 weights
-#: before it needed the same (screwdrivers 3 of 389 wrong at >= 0.6, 0 of 363 at >= 0.7).
-CLASS_PICK_CONFIDENCE = {"screwdriver": 0.7}
+#: detections matched to the true parts at IoU 0.5); each is the lowest score at which at most 0.5 % of that
+#: class's detections are another part. For the YOLOv5s-I shipped on 2026-12-25 after epoch 8 of its full-frame
+#: phase none is needed: at >= 0.6 predicted screwdrivers are another part in 1 of 393, flange couplings 1 of
+#: 422, tee valves 1 of 423, valves 1 of 440, six-port valves 0 of 440, elbows 0 of 386. The weights before it
+#: needed 0.7 for the screwdriver (2 of 392 wrong at >= 0.6, 1 of 370 at >= 0.7).
+CLASS_PICK_CONFIDENCE: dict[str, float] = {}
 
 #: What the cell runs its detector on unless told otherwise (twin.detect.config.RUNTIMES): ONNX Runtime,
 #: as a cell deployed on a CPU would (the same detections as torch, faster: 0.20 s against 0.23 s a 640x480
