@@ -29,7 +29,9 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -357,53 +359,57 @@ class SortingCell:
 
     def _push_over(self, standing: list[PartView], look: Look, failed: SpotCounter, rec: EpisodeRecord) -> bool:
         """Push over the first of the ``standing`` parts of ``look`` (on end, no free grasp: :meth:`_choose`)
-        that has a free direction to fall in; whether one was pushed. The push counts as a
-        failed attempt at the part's spot, so one that stays standing is left after
-        ``max_attempts_per_part``."""
-        if not standing:
-            return False
-        occupied = self._foreground(look.frame)[:, :2]
-        for v in standing:
+        that has a free direction to fall in (:meth:`_push_first`); whether one was pushed."""
+
+        def plan(v: PartView, occupied: np.ndarray) -> np.ndarray | None:
             length = max(part_info(v.detection.class_name).size)
-            d = placing.push_direction(v.position, length, occupied, self.layout, self.config)
-            if d is None:
-                continue
-            self._timer.enter("recovery")
-            try:
-                self.arm.push_over(v.position, d, float(v.position[2]))
-            except UnreachableError:
-                continue
-            failed.add(v.position)
-            rec.toppled += 1
-            self._next_look = None
-            if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
-                self._timer.enter("observe")
-                self.arm.move_to_observe()
-            return True
-        return False
+            return placing.push_direction(v.position, length, occupied, self.layout, self.config)
+
+        pushed = self._push_first(
+            standing, look, failed, plan, lambda v, d: self.arm.push_over(v.position, d, float(v.position[2]))
+        )
+        rec.toppled += pushed
+        return pushed
 
     def _nudge(self, hemmed: list[PartView], look: Look, failed: SpotCounter, rec: EpisodeRecord) -> bool:
         """Slide the first of the ``hemmed`` parts of ``look`` (lying, no free grasp: :meth:`_choose`) that has
-        a free way to go ``nudge_distance`` away from its neighbours; whether one was pushed. Like a push
-        over, it counts as a failed attempt at the part's spot, so a part that cannot be freed is left after
-        ``max_attempts_per_part``."""
-        if not hemmed:
+        a free way out from between its neighbours (:meth:`_push_first`); whether one was slid."""
+
+        def plan(v: PartView, occupied: np.ndarray) -> placing.Nudge | None:
+            assert v.height_map is not None  # choice.screen_views keeps only views with a height map
+            footprint = v.height_map.to_base_xy(*np.nonzero(v.height_map.part))
+            return placing.nudge_direction(v.position, footprint, occupied, self.layout, self.config)
+
+        pushed = self._push_first(
+            hemmed, look, failed, plan, lambda v, nudge: self.arm.nudge(nudge, float(v.position[2]))
+        )
+        rec.nudged += pushed
+        return pushed
+
+    def _push_first(
+        self,
+        views: list[PartView],
+        look: Look,
+        failed: SpotCounter,
+        plan: Callable[[PartView, np.ndarray], Any],
+        push: Callable[[PartView, Any], object],
+    ) -> bool:
+        """Push the first of ``views`` (parts of ``look``) for which ``plan(view, occupied (N, 2) [m])`` finds a
+        push, with ``push(view, planned)``; whether one was pushed. A push counts as a failed attempt at the
+        part's spot, so a part that it does not free is left after ``max_attempts_per_part``."""
+        if not views:
             return False
         occupied = self._foreground(look.frame)[:, :2]
-        for v in hemmed:
-            assert v.height_map is not None  # choice.screen_views keeps only views with a height map
-            hm = v.height_map
-            footprint = hm.to_base_xy(*np.nonzero(hm.part))
-            nudge = placing.nudge_direction(v.position, footprint, occupied, self.layout, self.config)
-            if nudge is None:
+        for v in views:
+            planned = plan(v, occupied)
+            if planned is None:
                 continue
             self._timer.enter("recovery")
             try:
-                self.arm.nudge(nudge, float(v.position[2]))
+                push(v, planned)
             except UnreachableError:
                 continue
             failed.add(v.position)
-            rec.nudged += 1
             self._next_look = None
             if not self.layout.camera_clear(self.controller.read_tcp_pose()[:3, 3]):
                 self._timer.enter("observe")
