@@ -223,6 +223,19 @@ PUSH_DIRECTIONS = 8
 FALL_HALF_WIDTH = 0.03
 
 
+def _push_directions() -> list[np.ndarray]:
+    """The PUSH_DIRECTIONS horizontal unit directions a push may take, counter-clockwise from +x."""
+    angles = [2 * np.pi * k / PUSH_DIRECTIONS for k in range(PUSH_DIRECTIONS)]
+    return [np.array([np.cos(a), np.sin(a)]) for a in angles]
+
+
+def _towards_middle(xy: np.ndarray, layout: CellLayout) -> np.ndarray:
+    """Horizontal unit direction from ``xy`` [m] to the middle of the pick region (a push's tie-break)."""
+    x0, x1, y0, y1 = layout.pick_region
+    middle = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
+    return (middle - xy) / max(float(np.linalg.norm(middle - xy)), 1e-9)
+
+
 def push_direction(
     position: np.ndarray, length: float, occupied_xy: np.ndarray, layout: CellLayout, config: CellConfig
 ) -> np.ndarray | None:
@@ -238,15 +251,11 @@ def push_direction(
     """
     p = np.asarray(position, dtype=float)[:2]
     pts = np.asarray(occupied_xy, dtype=float).reshape(-1, 2)
-    x0, x1, y0, y1 = layout.pick_region
-    middle = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
-    towards_middle = (middle - p) / max(float(np.linalg.norm(middle - p)), 1e-9)
+    towards_middle = _towards_middle(p, layout)
     rel = pts - p
     own = np.linalg.norm(rel, axis=1) < config.topple_start - FALL_HALF_WIDTH  # the part's own footprint
     best: tuple[tuple[int, float], np.ndarray] | None = None
-    for k in range(PUSH_DIRECTIONS):
-        a = 2 * np.pi * k / PUSH_DIRECTIONS
-        d = np.array([np.cos(a), np.sin(a)])
+    for d in _push_directions():
         start, end = p - d * config.topple_start, p + d * length
         if not (layout.in_pick_region(start) and layout.in_pick_region(end)):
             continue
@@ -319,15 +328,11 @@ def nudge_direction(
     if len(others) == 0:
         return None  # nothing hems it in: its grasp is blocked by something a push does not change
     tree = cKDTree(others)
-    x0, x1, y0, y1 = layout.pick_region
-    middle = np.array([(x0 + x1) / 2, (y0 + y1) / 2])
-    towards_middle = (middle - p[:2]) / max(float(np.linalg.norm(middle - p[:2])), 1e-9)
+    towards_middle = _towards_middle(p[:2], layout)
     rel = foot - p[:2]
     steps = np.arange(NUDGE_STEP, config.nudge_max + 1e-9, NUDGE_STEP)
     best: tuple[tuple[float, float], Nudge] | None = None
-    for k in range(PUSH_DIRECTIONS):
-        a = 2 * np.pi * k / PUSH_DIRECTIONS
-        d = np.array([np.cos(a), np.sin(a)])
+    for d in _push_directions():
         start_back = float(np.max(-(rel @ d))) + NUDGE_START
         start = p[:2] - d * start_back
         if not layout.in_pick_region(start) or np.min(np.linalg.norm(pts - start, axis=1)) < NUDGE_START - NUDGE_GAP:
